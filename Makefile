@@ -1,0 +1,33 @@
+# Two commands for a new user: `make demo` and `make test`. Both set everything up first.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.setup-stamp
+# glibc's allocator returns every large tensor to the OS and page-faults it afresh;
+# keeping big blocks in the heap makes the torch rasteriser up to ~2x faster (README).
+export MALLOC_MMAP_MAX_ := 0
+export MALLOC_TRIM_THRESHOLD_ := 17179869184
+export PREFECT_SERVER_ANALYTICS_ENABLED := false
+export DO_NOT_TRACK := 1
+
+.PHONY: setup test demo bench clean
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml constraints.txt
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q --upgrade pip
+	$(BIN)/python -m pip install -q -c constraints.txt -e '.[dev]'
+	touch $(STAMP)
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+demo: setup
+	$(BIN)/oscd demo
+
+bench: setup
+	$(BIN)/oscd bench raster --json out/bench_raster.json
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache

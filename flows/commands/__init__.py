@@ -1,0 +1,1 @@
+"""Command groups of the oscd CLI, one module each."""
