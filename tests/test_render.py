@@ -1,0 +1,124 @@
+"""The torch (packed-pairs) and tiles rasterisers against the brute-force oracle."""
+
+from dataclasses import replace
+
+import pytest
+import torch
+
+from oscd_core.camera import Camera
+from oscd_core.gaussians import Gaussians
+from oscd_core.render import blend_weights, rasterize
+from oscd_core.render.packed import _candidate_pairs
+from oscd_core.render.projection import project
+from oscd_core.render.reference import rasterize_reference
+
+PARAMS = ["means", "log_scales", "quats", "opacity_logits", "sh"]
+
+
+def random_scene(n, seed, dtype=torch.float32, degree=2, opaque=False, spread=0.5):
+    gen = torch.Generator().manual_seed(seed)
+    g = Gaussians.from_points(torch.randn(n, 3, generator=gen) * spread, torch.rand(n, 3, generator=gen),
+                              sh_degree=degree)
+    g = replace(
+        g,
+        log_scales=torch.log(torch.rand(n, 3, generator=gen) * 0.15 + 0.03),
+        quats=torch.randn(n, 4, generator=gen),
+        opacity_logits=(torch.full((n,), 6.0) if opaque else torch.randn(n, generator=gen) * 2),
+        sh=torch.randn(g.sh.shape, generator=gen) * 0.3,
+    )
+    return g._map(lambda x: x.to(dtype) if x.is_floating_point() else x)
+
+
+def camera(w=32, h=24, eye=(0.1, -0.2, -3.0)):
+    return Camera.look_at(eye, [0, 0, 0], [0, -1, 0], 0.9 * w, 0.95 * w, w / 2 + 0.3, h / 2 - 0.2, w, h)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("backend", ["torch", "tiles"])
+def test_forward_matches_brute_force(seed, backend):
+    g = random_scene(80, seed)
+    cam = camera()
+    bg = torch.tensor([0.2, 0.1, 0.4])
+    out = rasterize(g, cam, backend=backend, background=bg)
+    c, a, d = rasterize_reference(g, cam, background=bg)
+    assert out.n_pairs > 500
+    assert (out.color - c).abs().max() <= 1e-5
+    assert (out.alpha - a).abs().max() <= 1e-5
+    assert (out.depth - d).abs().max() <= 1e-5
+
+
+@pytest.mark.parametrize("backend", ["torch", "tiles"])
+def test_early_termination_is_exact(backend):
+    # Stacked, nearly opaque Gaussians: many pixels reach T < 1e-4 and must stop there.
+    g = random_scene(150, 7, opaque=True, spread=0.2)
+    cam = camera()
+    proj = project(g, cam)
+    candidates = len(_candidate_pairs(proj, cam.width, cam.height)[0])
+    out = rasterize(g, cam, backend=backend)
+    c, a, d = rasterize_reference(g, cam)
+    assert out.n_pairs < 0.8 * candidates, "scene must exercise early termination"
+    assert (out.color - c).abs().max() <= 1e-5
+    assert (out.alpha - a).abs().max() <= 1e-5
+    assert (1 - out.alpha).min() < 1e-3
+
+
+@pytest.mark.parametrize("backend", ["torch", "tiles"])
+def test_gradients_match_finite_differences(backend):
+    g = random_scene(10, 3, dtype=torch.float64, degree=2)
+    cam = camera(16, 12)
+    gen = torch.Generator().manual_seed(0)
+    wc = torch.randn(12, 16, 3, generator=gen, dtype=torch.float64)
+    wa = torch.randn(12, 16, generator=gen, dtype=torch.float64)
+    wd = torch.randn(12, 16, generator=gen, dtype=torch.float64)
+    bg = torch.tensor([0.1, 0.2, 0.3], dtype=torch.float64)
+
+    def loss(*params):
+        o = rasterize(replace(g, **dict(zip(PARAMS, params))), cam, backend=backend, background=bg)
+        return (o.color * wc).sum() + (o.alpha * wa).sum() + (o.depth * wd).sum()
+
+    params = [getattr(g, k).clone().requires_grad_(True) for k in PARAMS]
+    assert torch.autograd.gradcheck(loss, params, eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_means2d_gradient_is_exposed():
+    g = random_scene(40, 4)
+    g.means.requires_grad_(True)
+    out = rasterize(g, camera())
+    out.color.sum().backward()
+    assert out.means2d.grad is not None
+    vis = out.visible
+    assert vis.any() and (out.radii[vis] > 0).all() and (out.radii[~vis] == 0).all()
+    assert out.means2d.grad[vis].abs().sum() > 0
+    assert out.means2d.grad[~vis].abs().sum() == 0
+
+
+def test_blend_weights_reproduce_render():
+    g = random_scene(120, 5, degree=0)
+    cam = camera(40, 30)
+    out = rasterize(g, cam)
+    bw = blend_weights(g, cam)
+    center = torch.as_tensor(cam.center, dtype=torch.float32)
+    assert len(bw) == out.n_pairs
+    assert (bw.render(g.colors(center)) - out.color).abs().max() <= 1e-5
+    assert (bw.render(torch.ones(len(g))) - out.alpha).abs().max() <= 1e-5
+    csr = bw.to_sparse_csr()
+    c = torch.rand(len(g))
+    assert ((csr @ c).reshape(30, 40) - bw.render(c)).abs().max() <= 1e-5
+
+
+def test_override_color_renders_scalar_values():
+    g = random_scene(60, 6)
+    cam = camera()
+    values = torch.rand(len(g))
+    out = rasterize(g, cam, override_color=values)
+    c, _, _ = rasterize_reference(g, cam, override_color=values)
+    assert out.color.shape == (24, 32, 1)
+    assert (out.color - c).abs().max() <= 1e-5
+
+
+def test_behind_camera_is_culled():
+    g = random_scene(30, 8)
+    cam = camera(eye=(0, 0, -3))
+    g.means[:, 2] = -5.0  # everything behind the camera
+    out = rasterize(g, cam)
+    assert out.n_pairs == 0 and not out.visible.any() and out.alpha.abs().max() == 0
