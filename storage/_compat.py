@@ -76,3 +76,17 @@ def is_local(url: str) -> bool:
 def local_path(url: str) -> str:
     parsed = urlparse(url)
     return parsed.path if parsed.scheme == "file" else url
+
+
+ConflictError = getattr(icechunk, "ConflictError", icechunk.IcechunkError)
+
+
+def create_repository(storage: "icechunk.Storage") -> "icechunk.Repository":
+    """Create a repository that icechunk 1.x can still open.
+
+    icechunk 2 writes its own (v2) on-disk format by default, which 1.x cannot read;
+    set OSCD_ICECHUNK_SPEC=2 to opt in once every machine of the campaign runs 2.x."""
+    if ICECHUNK_MAJOR >= 2:
+        spec = int(os.environ.get("OSCD_ICECHUNK_SPEC", "1"))
+        return icechunk.Repository.create(storage, spec_version=spec)
+    return icechunk.Repository.create(storage)

@@ -94,19 +94,21 @@ class CampaignStore:
                     attrs: Mapping | None = None, flow_run_id: str | None = None) -> "SiteStore":
         """Create the repository of a new site and commit its attrs."""
         schema.check_name("site", site_id)
-        if self.site_exists(site_id):
-            raise StoreError(f"site {site_id!r} already exists in {self.root}; choose another name "
-                             "or run rounds on the existing site")
-        if self.local:
-            Path(_compat.local_path(self.root)).mkdir(parents=True, exist_ok=True)
-        try:
-            repo = icechunk.Repository.create(self._storage(site_id))
-        except icechunk.IcechunkError as exc:
-            raise StoreError(f"cannot create site {site_id!r} in {self.root}: {exc}") from exc
-        site = SiteStore(self, site_id, repo)
-        with site.stage("create", round=None, flow_run_id=flow_run_id) as tx:
-            tx.root.attrs.update({"oscd_schema": schema.SCHEMA_VERSION})
-            tx.set_site(name=name or site_id, cameras=cameras, created=_now(), **dict(attrs or {}))
+        lock = SiteLock(self.lock_dir / f"{site_id}.lock", site_id, owner=flow_run_id)
+        with lock:
+            if self.site_exists(site_id):
+                raise StoreError(f"site {site_id!r} already exists in {self.root}; choose another name "
+                                 "or run rounds on the existing site")
+            if self.local:
+                Path(_compat.local_path(self.root)).mkdir(parents=True, exist_ok=True)
+            try:
+                repo = _compat.create_repository(self._storage(site_id))
+            except icechunk.IcechunkError as exc:
+                raise StoreError(f"cannot create site {site_id!r} in {self.root}: {exc}") from exc
+            site = SiteStore(self, site_id, repo, lock=lock)
+            with site.stage("create", round=None, flow_run_id=flow_run_id) as tx:
+                tx.root.attrs.update({"oscd_schema": schema.SCHEMA_VERSION})
+                tx.set_site(name=name or site_id, cameras=cameras, created=_now(), **dict(attrs or {}))
         log.info("created site %s in %s", site_id, self.root)
         return site
 
@@ -133,15 +135,21 @@ class CampaignStore:
 class SiteStore:
     """One site's repository: reading (views, history) and writing (stages, rounds)."""
 
-    def __init__(self, campaign: CampaignStore, site_id: str, repo: icechunk.Repository):
+    def __init__(self, campaign: CampaignStore, site_id: str, repo: icechunk.Repository,
+                 lock: SiteLock | None = None):
         self.campaign = campaign
         self.id = site_id
         self.repo = repo
         self.settings = campaign.settings
-        self._lock = SiteLock(campaign.lock_dir / f"{site_id}.lock", site_id)
+        self._lock = lock or SiteLock(campaign.lock_dir / f"{site_id}.lock", site_id)
 
     def __repr__(self) -> str:
         return f"SiteStore({self.id!r} in {self.campaign.root!r})"
+
+    def __reduce__(self):
+        # Pickles as "reopen this site" (no lock, no open sessions), e.g. for task inputs.
+        c = self.campaign
+        return (_reopen_site, (c.root, c.storage_options, c.settings.model_dump(), str(c.lock_dir), self.id))
 
     # -- locking ------------------------------------------------------------------------
     @contextmanager
@@ -257,7 +265,7 @@ class SiteStore:
                 text = message or (f"{stage}" + (f" (round {round})" if round is not None else ""))
                 try:
                     tx.snapshot_id = _compat.commit(session, text, meta)
-                except icechunk.ConflictError as exc:
+                except _compat.ConflictError as exc:
                     raise StoreError(f"site {self.id!r} was changed by another writer during stage "
                                      f"{stage!r}; re-run the stage") from exc
             except BaseException:
@@ -575,6 +583,10 @@ class RoundWriter:
                          self.site.id, self.round, self.stage, dropped, self.frames_committed)
         finally:
             self.site._lock.release()
+
+
+def _reopen_site(root, storage_options, settings, lock_dir, site_id) -> SiteStore:
+    return CampaignStore(root, storage_options, StoreSettings(**settings), lock_dir).site(site_id)
 
 
 def _zeros(shape):

@@ -275,6 +275,14 @@ def test_second_writer_gets_store_error(surveyed):
         tx.set_site(b=2)
 
 
+def test_site_pickles_as_a_reopen(surveyed):
+    import pickle
+
+    site, splat = surveyed
+    again = pickle.loads(pickle.dumps(site))
+    assert again.id == "bridge" and again.head() == site.head() and not again._lock.held
+
+
 def test_stale_lock_file_of_dead_process_is_taken_over(surveyed):
     site, _ = surveyed
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
