@@ -426,6 +426,7 @@ class PoseResult:
     inliers: int = 0
     matches: int = 0
     retrieved: list[str] = field(default_factory=list)
+    candidates: list[str] = field(default_factory=list)   # the re-ranked shortlist, best first
     timings_ms: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -442,7 +443,7 @@ class PoseResult:
 
     def to_dict(self) -> dict:
         return {"status": self.status, "reason": self.reason, "inliers": self.inliers,
-                "matches": self.matches, "retrieved": list(self.retrieved),
+                "matches": self.matches, "retrieved": list(self.retrieved), "candidates": list(self.candidates),
                 "timings_ms": dict(self.timings_ms),
                 "camera": None if self.camera is None else self.camera.to_dict()}
 
@@ -498,6 +499,7 @@ class Localiser:
         per_ref.sort(key=lambda r: -r[0])
         chosen = per_ref[:cfg.top_n]
         retrieved = [str(self.index.names[r[1]]) for r in chosen]
+        candidates = [str(self.index.names[r[1]]) for r in per_ref]
         t2 = time.perf_counter()
         timings["retrieval"] = (t2 - t1) * 1e3
 
@@ -514,7 +516,7 @@ class Localiser:
         if n_match < cfg.min_inliers:
             timings["pose"] = (time.perf_counter() - t2) * 1e3
             return PoseResult("unlocalised", f"only {n_match} 2D-3D matches (< {cfg.min_inliers})",
-                              matches=n_match, retrieved=retrieved, timings_ms=timings)
+                              matches=n_match, retrieved=retrieved, candidates=candidates, timings_ms=timings)
         s = max(w, h) / min(max(w, h), cfg.query_max_side)
         try:
             est = estimate_pose_pnp(p2, p3, cam, max_reproj_px=cfg.ransac_max_reproj_px * s,
@@ -527,13 +529,13 @@ class Localiser:
         timings["pose"] = (time.perf_counter() - t2) * 1e3
         if est is None:
             return PoseResult("unlocalised", "PnP RANSAC found no pose", matches=n_match,
-                              retrieved=retrieved, timings_ms=timings)
+                              retrieved=retrieved, candidates=candidates, timings_ms=timings)
         R, t, inl = est
         n_inl = int(inl.sum())
         if n_inl < cfg.min_inliers:
             return PoseResult("unlocalised", f"only {n_inl} PnP inliers (< {cfg.min_inliers})",
-                              inliers=n_inl, matches=n_match, retrieved=retrieved, timings_ms=timings)
-        return PoseResult("ok", "", cam.with_pose(R, t), n_inl, n_match, retrieved, timings)
+                              inliers=n_inl, matches=n_match, retrieved=retrieved, candidates=candidates, timings_ms=timings)
+        return PoseResult("ok", "", cam.with_pose(R, t), n_inl, n_match, retrieved, candidates, timings)
 
 
 def pose_errors(est: Camera, gt: Camera) -> tuple[float, float]:
