@@ -1,0 +1,53 @@
+"""`oscd synth`: generate a synthetic inspection site with exact ground truth (issue 3).
+
+Thin CLI over `oscd_core.synthetic.generate_site`; `--suite dev` fills the cache with
+the six scenes of the `dev` benchmark suite instead.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+log = logging.getLogger(__name__)
+
+
+def synth(
+    preset: str = typer.Option("tiny", "--preset", "-p", help="preset name, e.g. tiny, bench, bench_outdoor_360"),
+    seed: int = typer.Option(0, "--seed", "-s", help="random seed: same preset + seed → identical files"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output folder (replaced if an earlier site)"),
+    rounds: int = typer.Option(1, "--rounds", "-r", help="successive inspection rounds"),
+    preview: bool = typer.Option(False, "--preview", help="also write <out>/preview.png (contact sheet)"),
+    suite: Optional[str] = typer.Option(None, "--suite", help="generate/cache a named suite instead (dev)"),
+    list_presets: bool = typer.Option(False, "--list", help="list the presets and exit"),
+) -> None:
+    """Generate a synthetic site: reference + inference captures, GT poses, depth, change masks."""
+    from oscd_core.errors import InputError
+    from oscd_core.synthetic import PRESETS, dev_suite, generate_site, preset_names
+
+    if list_presets:
+        for name in preset_names():
+            c = PRESETS.get(name)
+            desc = (f"{c.capture.width}x{c.capture.height}, {c.capture.n_reference}+{c.capture.n_inference} views"
+                    if c else "alias")
+            typer.echo(f"{name:20s} {desc}")
+        return
+    if suite is not None:
+        if suite != "dev":
+            raise InputError(f"unknown suite {suite!r}; the only suite is 'dev'")
+        for path in dev_suite():
+            typer.echo(str(path))
+        return
+    if out is None:
+        raise InputError("--out is required: the folder to write the site into")
+    path = generate_site(preset, seed, out, rounds=rounds, preview=preview)
+    typer.echo(str(path))
+    if preview:
+        typer.echo(str(path / "preview.png"))
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    app.command("synth")(synth)
