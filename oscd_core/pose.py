@@ -53,7 +53,7 @@ class PoseConfig(BaseModel):
     query_max_side: int = Field(640, description="frames are processed at most this large")
     query_top_k: int = Field(2048, description="XFeat keypoints per frame")
     top_n: int = Field(4, description="reference images whose 2D-3D matches feed PnP (paper: 4)")
-    shortlist: int = Field(8, description="VLAD candidates re-ranked by match count")
+    shortlist: int = Field(6, description="VLAD candidates re-ranked by match count")
     ransac_max_reproj_px: float = Field(3.0, description="PnP RANSAC inlier threshold (working px)")
     ransac_min_iterations: int = 100
     ransac_max_iterations: int = 10000
@@ -74,7 +74,7 @@ class PoseConfig(BaseModel):
 
 POSE_PRESETS: dict[str, dict] = {
     # 2-core CPU: 800 px reference features, 640 px frames with 2048 keypoints
-    "cpu": {"features": "cpu", "query_max_side": 640, "query_top_k": 2048, "shortlist": 8},
+    "cpu": {"features": "cpu", "query_max_side": 640, "query_top_k": 2048, "shortlist": 6},
     # GPU: larger images and more keypoints, wider shortlist
     "gpu": {"features": "gpu", "query_max_side": 1024, "query_top_k": 4096, "shortlist": 12},
 }
