@@ -68,22 +68,38 @@ def lund_door_dataset(root: Path, work: Path) -> PoseDataset:
                        {n: model.cameras[n] for n in queries})
 
 
-def scene_dataset(scene: Path) -> PoseDataset:
+def _read_gt(model_dir: Path, work: Path):
+    """Read a ground-truth COLMAP text model; tolerates numbers written as 'np.float64(x)'
+    (numpy-2 reprs) by reading a cleaned copy."""
+    import re
+
+    try:
+        return read_colmap_model(model_dir)
+    except InputError:
+        clean = work / "gt_clean" / model_dir.parent.name
+        clean.mkdir(parents=True, exist_ok=True)
+        for f in model_dir.glob("*.txt"):
+            (clean / f.name).write_text(re.sub(r"np\.(?:float|int)\d*\(([^()]*)\)", r"\1", f.read_text()))
+        return read_colmap_model(clean)
+
+
+def scene_dataset(scene: Path, work: Path | None = None) -> PoseDataset:
     """A PASLCD-layout scene with ground truth: <scene>/{reference,inference}_scene/{images,sparse_gt}."""
     ref, inf = scene / "reference_scene", scene / "inference_scene"
-    ref_gt = read_colmap_model(ref / "sparse_gt")
-    inf_gt = read_colmap_model(inf / "sparse_gt")
+    work = work or Path(tempfile.mkdtemp(prefix="oscd-gt-"))
+    ref_gt = _read_gt(ref / "sparse_gt", work)
+    inf_gt = _read_gt(inf / "sparse_gt", work)
     if ref_gt.distorted or inf_gt.distorted:
         raise InputError(f"{scene}: ground-truth cameras with distortion are not supported by the bench")
     return PoseDataset(scene.name, ref / "images", ref_gt.cameras, inf / "images", inf_gt.cameras)
 
 
-def dev_suite_datasets(cache_dir: Path | None) -> list[PoseDataset]:
+def dev_suite_datasets(cache_dir: Path | None, work: Path) -> list[PoseDataset]:
     try:
         from oscd_core.synthetic import dev_suite
     except ImportError as exc:
         raise InputError(f"the synthetic dev suite is not available yet ({exc})") from exc
-    return [scene_dataset(Path(p)) for p in dev_suite(cache_dir=cache_dir)]
+    return [scene_dataset(Path(p), work) for p in dev_suite(cache_dir=cache_dir)]
 
 
 # ---------------------------------------------------------------------------------------
@@ -258,6 +274,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         json_path: Path = typer.Option(..., "--json", help="where to write {'datasets': [...]}"),
         suite: Optional[str] = typer.Option(None, "--suite", help="synthetic suite to run ('dev')"),
         real: Optional[Path] = typer.Option(None, "--real", help="lund_door folder (real photos + GT)"),
+        scene: Optional[list[Path]] = typer.Option(None, "--scene",
+                                                   help="extra PASLCD-layout scene with sparse_gt/ (repeatable)"),
         preset: str = typer.Option("cpu", "--preset", help="pose/SfM preset: cpu or gpu"),
         workdir: Optional[Path] = typer.Option(None, "--workdir", help="keep intermediate files here"),
         cache_dir: Optional[Path] = typer.Option(None, "--cache-dir", help="synthetic suite cache"),
@@ -269,8 +287,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
 
         if threads:
             torch.set_num_threads(threads)
-        if suite is None and real is None:
-            raise InputError("nothing to run: give --suite dev and/or --real DIR")
+        if suite is None and real is None and not scene:
+            raise InputError("nothing to run: give --suite dev, --real DIR and/or --scene DIR")
         if suite not in (None, "dev"):
             raise InputError(f"unknown suite {suite!r}; the available suite is 'dev'")
         tmp = None
@@ -283,8 +301,11 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
             if real is not None:
                 ds = lund_door_dataset(real, workdir / real.name / "data")
                 rows += bench_dataset(ds, workdir / real.name, preset, anchor)
+            for sc in scene or []:
+                ds = scene_dataset(sc, workdir / sc.name)
+                rows += bench_dataset(ds, workdir / ds.name, preset, anchor)
             if suite == "dev":
-                for ds in dev_suite_datasets(cache_dir):
+                for ds in dev_suite_datasets(cache_dir, workdir):
                     rows += bench_dataset(ds, workdir / ds.name, preset, anchor)
         finally:
             if tmp is not None:
