@@ -30,6 +30,7 @@ class CaptureConfig(_Frozen):
     n_inference: int = 25
     supersample: int = Field(2, description="s×s rays per pixel for the colour images")
     n_reference_points: int = Field(20000, description="surface points written to sparse_gt/points3D.txt")
+    large_texture: int = Field(1024, description="texture size (px) of floors, walls, ground and fences")
 
 
 class ChangeConfig(_Frozen):
@@ -79,7 +80,7 @@ def _variants(size: str, capture: CaptureConfig, changes: ChangeConfig) -> dict[
 PRESETS: dict[str, SynthConfig] = {
     # unit tests of every stage: seconds to generate, a handful of changes
     **_variants("tiny", CaptureConfig(width=160, height=120, n_reference=12, n_inference=6,
-                                      n_reference_points=3000),
+                                      n_reference_points=3000, large_texture=512),
                 ChangeConfig(n_objects=(10, 12), n_changes=(4, 5), min_views=2, min_pixels=12,
                              visibility_scale=0.5)),
     # benchmarks (the `dev` suite): PASLCD-like capture at 320×240

@@ -298,46 +298,49 @@ def id_maps_batched(state: SiteState, cams: list[Camera], device: str = "cpu") -
     return oid[idx].reshape(len(cams), H, W).cpu().numpy()
 
 
-def render_linear(state: SiteState, cam: Camera, tex: DeviceTextures, ss: int = 2,
-                  device: str = "cpu") -> np.ndarray:
-    """Linear radiance image H×W×3 (float32) of the site seen by `cam`."""
-    prims = state.primitives()
-    rays = camera_rays(cam, ss, device)
-    t, idx = nearest_hit(prims, rays, [_screen_rect(p, cam, ss) for p in prims])
-    Hs, Ws = t.shape
-    flat_idx = idx.reshape(-1)
-    out = torch.zeros(Hs * Ws, 3, dtype=torch.float32, device=device)
-    hit = flat_idx >= 0
-    dxf, dyf, dzf, tf = rays.dx.reshape(-1), rays.dy.reshape(-1), rays.dz.reshape(-1), t.reshape(-1)
-    # sky
+def _pixel_rays(cam: Camera, u: torch.Tensor, v: torch.Tensor, ss: int) -> Rays:
+    """Rays through pixel coordinates (u, v) (float64 tensors of any shape)."""
+    xc, yc = (u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy
+    norm = torch.sqrt(xc * xc + yc * yc + 1.0)
+    R = cam.R
+    dw = [((R[0, i] * xc + R[1, i] * yc + R[2, i]) / norm).to(torch.float32) for i in range(3)]
+    c = cam.center
+    return Rays(float(c[0]), float(c[1]), float(c[2]), dw[0], dw[1], dw[2], (1.0 / norm).to(torch.float32),
+                1.0 / (ss * math.sqrt(cam.fx * cam.fy)))
+
+
+def _shade(state: SiteState, prims: list[Primitive], tex: DeviceTextures, rays: Rays, t: torch.Tensor,
+           idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Linear colour (N×3) and light visibility (N, 1 = lit) of flat rays with known hits."""
+    device = t.device
+    n = t.shape[0]
+    out = torch.zeros(n, 3, dtype=torch.float32, device=device)
+    vis_all = torch.zeros(n, dtype=torch.float32, device=device)
+    hit = idx >= 0
     if state.sky:
-        miss = ~hit
-        if miss.any():
-            e = torch.clamp(dzf[miss], 0, 1)[:, None] ** 0.6
+        miss = torch.nonzero(~hit).squeeze(1)
+        if miss.numel():
+            e = torch.clamp(rays.dz[miss], 0, 1)[:, None] ** 0.6
             hor = torch.tensor(SKY_HORIZON, device=device)
             zen = torch.tensor(SKY_ZENITH, device=device)
             out[miss] = hor * (1 - e) + zen * e
-    # surfaces: per primitive normals and albedo
-    n_hit = int(hit.sum())
-    if n_hit == 0:
-        return out.reshape(Hs, Ws, 3).cpu().numpy()
     hit_rows = torch.nonzero(hit).squeeze(1)
-    order_idx = flat_idx[hit_rows]
+    n_hit = hit_rows.numel()
+    if n_hit == 0:
+        return out, vis_all
+    order_idx = idx[hit_rows]
     N = torch.zeros(n_hit, 3, dtype=torch.float32, device=device)
     A = torch.zeros(n_hit, 3, dtype=torch.float32, device=device)
-    th = tf[hit_rows]
-    dxh, dyh, dzh = dxf[hit_rows], dyf[hit_rows], dzf[hit_rows]
-    pix_m = rays.pixel_m
-    for k, p in enumerate(prims):
+    th = t[hit_rows]
+    dxh, dyh, dzh = rays.dx[hit_rows], rays.dy[hit_rows], rays.dz[hit_rows]
+    for k in torch.unique(order_idx).tolist():
+        p = prims[k]
         sel = torch.nonzero(order_idx == k).squeeze(1)
-        if sel.numel() == 0:
-            continue
         d3 = (dxh[sel], dyh[sel], dzh[sel])
         (nx, ny, nz), u, v = surface(p, rays.ox, rays.oy, rays.oz, *d3, th[sel])
         cosang = torch.clamp((nx * d3[0] + ny * d3[1] + nz * d3[2]).abs(), min=0.25)
-        A[sel] = albedo(tex, p.material, u, v, th[sel] * pix_m / cosang)
+        A[sel] = albedo(tex, p.material, u, v, th[sel] * rays.pixel_m / cosang)
         N[sel] = torch.stack([nx, ny, nz], 1)
-    # hit points and lighting
     X = torch.stack([rays.ox + th * dxh, rays.oy + th * dyh, rays.oz + th * dzh], 1)
     light = state.light
     if light.kind == "point":
@@ -363,10 +366,54 @@ def render_linear(state: SiteState, cam: Camera, tex: DeviceTextures, ss: int = 
     amb = torch.tensor(light.ambient, dtype=torch.float32, device=device)
     lc = torch.tensor(light.color, dtype=torch.float32, device=device)
     out[hit_rows] = A * (amb + lc * (ndl * vis)[:, None])
-    img = out.reshape(Hs, Ws, 3)
+    vis_all[hit_rows] = vis
+    return out, vis_all
+
+
+def render_view(state: SiteState, cam: Camera, tex: DeviceTextures, ss: int = 2, device: str = "cpu"
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(linear radiance H×W×3 float32, object ids H×W int32 (0 = sky), z-depth H×W float32 (0 = none)).
+
+    One ray per pixel centre gives ids, depth and the colour of interior pixels; pixels on
+    a geometric or shadow edge (their primitive or lit/shadowed state differs from a
+    4-neighbour's) are re-rendered with ss×ss rays and averaged (adaptive supersampling:
+    textures are already prefiltered by their mip maps)."""
+    prims = state.primitives()
+    H, W = cam.height, cam.width
+    rays = camera_rays(cam, 1, device)
+    t, idx = nearest_hit(prims, rays, [_screen_rect(p, cam, 1) for p in prims])
+    flat = Rays(rays.ox, rays.oy, rays.oz, rays.dx.reshape(-1), rays.dy.reshape(-1), rays.dz.reshape(-1),
+                rays.zscale, rays.pixel_m)
+    col, vis = _shade(state, prims, tex, flat, t.reshape(-1), idx.reshape(-1))
+    img = col.reshape(H, W, 3)
     if ss > 1:
-        img = img.reshape(cam.height, ss, cam.width, ss, 3).mean(dim=(1, 3))
-    return img.cpu().numpy()
+        key = idx * 2 + (vis.reshape(H, W) > 0.5).long()
+        edge = torch.zeros(H, W, dtype=torch.bool, device=device)
+        dh = key[:, 1:] != key[:, :-1]
+        dv = key[1:, :] != key[:-1, :]
+        edge[:, 1:] |= dh
+        edge[:, :-1] |= dh
+        edge[1:, :] |= dv
+        edge[:-1, :] |= dv
+        rr, cc = torch.nonzero(edge, as_tuple=True)
+        if rr.numel():
+            off = (torch.arange(ss, dtype=torch.float64, device=device) + 0.5) / ss
+            u = (cc.double()[:, None, None] + off[None, None, :]).expand(-1, ss, ss).reshape(-1)
+            v = (rr.double()[:, None, None] + off[None, :, None]).expand(-1, ss, ss).reshape(-1)
+            sub = _pixel_rays(cam, u, v, ss)
+            ts, idxs = nearest_hit(prims, sub)
+            cs, _ = _shade(state, prims, tex, sub, ts, idxs)
+            img[rr, cc] = cs.reshape(-1, ss * ss, 3).mean(1)
+    oid = torch.tensor([p.object_id for p in prims] + [0], dtype=torch.int32, device=device)
+    ids = oid[idx]
+    depth = torch.where(idx >= 0, t * rays.zscale, torch.zeros_like(t))
+    return img.cpu().numpy(), ids.cpu().numpy(), depth.cpu().numpy().astype(np.float32)
+
+
+def render_linear(state: SiteState, cam: Camera, tex: DeviceTextures, ss: int = 2,
+                  device: str = "cpu") -> np.ndarray:
+    """Linear radiance image H×W×3 (float32) of the site seen by `cam`."""
+    return render_view(state, cam, tex, ss, device)[0]
 
 
 def _basis(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

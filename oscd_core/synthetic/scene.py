@@ -338,8 +338,9 @@ def build_site(config: SynthConfig, rng: np.random.Generator) -> tuple[SiteState
 
 
 def _indoor(config: SynthConfig, rng, tb: TextureBankBuilder, object_textures) -> SiteState:
+    big = config.capture.large_texture
     hx, hy, hz = 4.5, 4.0, 3.0
-    floor = Material(tb.add(str(rng.choice(["wood", "tiles", "stones"])), 1024), 4.5,
+    floor = Material(tb.add(str(rng.choice(["wood", "tiles", "stones"])), big), 4.5,
                      detail_tex=tb.add("gray:gravel", 256), detail_tile=0.7, detail_weight=0.35)
     ceiling = Material(tb.add("noise", 512), 4.0)
     wall_kinds = ["gray:brick", "stones", "noise", "gray:brick"]
@@ -352,7 +353,7 @@ def _indoor(config: SynthConfig, rng, tb: TextureBankBuilder, object_textures) -
     walls = [((0, hy + 0.05, hz / 2), (hx + 0.2, 0.05, hz / 2)), ((0, -hy - 0.05, hz / 2), (hx + 0.2, 0.05, hz / 2)),
              ((hx + 0.05, 0, hz / 2), (0.05, hy + 0.2, hz / 2)), ((-hx - 0.05, 0, hz / 2), (0.05, hy + 0.2, hz / 2))]
     for (c, h), kind in zip(walls, wall_kinds):
-        mat = Material(tb.add(kind, 1024), 5.0, tuple(float(v) for v in rng.uniform(0.8, 1.1, 3)),
+        mat = Material(tb.add(kind, big), 5.0, tuple(float(v) for v in rng.uniform(0.8, 1.1, 3)),
                        detail_tex=tb.add("noise", 256), detail_tile=0.9, detail_weight=0.3)
         objs.append(_slab(oid, f"wall_{oid}", c, h, mat, casts_shadow=False))
         oid += 1
@@ -397,15 +398,16 @@ def _indoor(config: SynthConfig, rng, tb: TextureBankBuilder, object_textures) -
 
 
 def _outdoor(config: SynthConfig, rng, tb: TextureBankBuilder, object_textures) -> SiteState:
+    big = config.capture.large_texture
     half = 12.0
-    ground = Material(tb.add("gray:grass", 1024), 9.0, (0.75, 1.0, 0.65),
+    ground = Material(tb.add("gray:grass", big), 9.0, (0.75, 1.0, 0.65),
                       detail_tex=tb.add("gray:gravel", 256), detail_tile=1.3, detail_weight=0.4)
     objs, oid = [], 1
     objs.append(_slab(oid, "ground", (0, 0, -0.05), (30.0, 30.0, 0.05), ground, casts_shadow=False))
     oid += 1
     fence_h = float(rng.uniform(1.1, 1.6))
     for side in range(4):
-        mat = Material(tb.add(str(rng.choice(["gray:brick", "stones", "wood"])), 1024), 6.0,
+        mat = Material(tb.add(str(rng.choice(["gray:brick", "stones", "wood"])), big), 6.0,
                        tuple(float(v) for v in rng.uniform(0.8, 1.1, 3)),
                        detail_tex=tb.add("noise", 256), detail_tile=1.0, detail_weight=0.3)
         if side < 2:
