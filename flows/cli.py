@@ -49,7 +49,10 @@ def _setup_logging() -> None:
 
 def main() -> None:
     """Console-script entry point."""
+    from oscd_core.runtime import tune_allocator
+
     _setup_logging()
+    tune_allocator()
     try:
         app(standalone_mode=False)
     except OscdError as exc:

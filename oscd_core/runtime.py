@@ -1,0 +1,38 @@
+"""Process-level settings that make the CPU path fast.
+
+glibc's allocator serves every large block with a fresh mmap and returns it on free,
+so each big tensor of a rasterisation pass page-faults afresh (ARCHITECTURE.md). The
+same effect as MALLOC_MMAP_MAX_=0 / MALLOC_TRIM_THRESHOLD_ is set at run time with
+mallopt: large blocks stay in the heap and are reused. The CLI calls this at start-up.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import logging
+import os
+
+log = logging.getLogger(__name__)
+
+M_TRIM_THRESHOLD = -1
+M_MMAP_MAX = -4
+_tuned = False
+
+
+def tune_allocator() -> bool:
+    """Keep large blocks in the glibc heap (no-op elsewhere or when OSCD_ALLOCATOR=glibc)."""
+    global _tuned
+    if _tuned or os.environ.get("OSCD_ALLOCATOR", "tuned") == "glibc":
+        return _tuned
+    name = ctypes.util.find_library("c")
+    if not name:
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        ok = libc.mallopt(M_MMAP_MAX, 0) == 1 and libc.mallopt(M_TRIM_THRESHOLD, 2 ** 31 - 1) == 1
+    except (OSError, AttributeError):  # not glibc
+        return False
+    _tuned = bool(ok)
+    log.debug("allocator tuned: %s", _tuned)
+    return _tuned
