@@ -210,19 +210,24 @@ def write_colmap_text(path: str | Path, cameras: dict[str, Camera], points: np.n
         f.write("# CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n")
         for i, n in enumerate(names, 1):
             c = cameras[n]
-            f.write(f"{i} PINHOLE {c.width} {c.height} {c.fx!r} {c.fy!r} {c.cx!r} {c.cy!r}\n")
+            f.write(f"{i} PINHOLE {c.width} {c.height} " + _nums(c.fx, c.fy, c.cx, c.cy) + "\n")
     with open(path / "images.txt", "w") as f:
         f.write("# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n# POINTS2D[] as (X, Y, POINT3D_ID)\n")
         for i, n in enumerate(names, 1):
             c = cameras[n]
             q = rotmat_to_quat(c.R)
-            f.write(f"{i} {q[0]!r} {q[1]!r} {q[2]!r} {q[3]!r} {c.t[0]!r} {c.t[1]!r} {c.t[2]!r} {i} {n}\n\n")
+            f.write(f"{i} " + _nums(*q, *c.t) + f" {i} {n}\n\n")
     with open(path / "points3D.txt", "w") as f:
         f.write("# POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[]\n")
         if points is not None:
             cols = np.full((len(points), 3), 128, np.uint8) if colors is None else colors
             for i, (p, c) in enumerate(zip(points, cols), 1):
-                f.write(f"{i} {p[0]!r} {p[1]!r} {p[2]!r} {int(c[0])} {int(c[1])} {int(c[2])} 0\n")
+                f.write(f"{i} " + _nums(*p) + f" {int(c[0])} {int(c[1])} {int(c[2])} 0\n")
+
+
+def _nums(*values) -> str:
+    """Numbers as shortest round-trip decimal text (numpy 2 scalars repr as np.float64(...))."""
+    return " ".join(repr(float(v)) for v in values)
 
 
 def rotmat_to_quat(R: np.ndarray) -> np.ndarray:
