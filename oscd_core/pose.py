@@ -47,6 +47,7 @@ class PoseConfig(BaseModel):
     # --- index: triangulation (thresholds in pixels of the working resolution)
     tri_max_reproj_px: float = Field(2.0, description="max reprojection error of an observation")
     tri_min_parallax_deg: float = Field(1.0, description="min angle between the rays of a triangulated point")
+    tri_fallback_min_parallax_deg: float = Field(3.0, description="parallax the two-view fallback points need")
     tri_max_track_length: int = Field(64, description="longer tracks are chained mismatches: dropped")
     vlad_words: int = Field(32, description="visual words of the VLAD global descriptor used for retrieval")
     # --- localisation
@@ -389,6 +390,30 @@ def build_pose_index(images: Sequence, cameras: Sequence[Camera], config: PoseCo
     graph = coo_matrix((np.ones(len(ea)), (ea, eb)), shape=(K, K))
     _, labels = connected_components(graph, directed=False)
     points, valid, track_ids = _triangulate_tracks(labels, node_img, xy, cams, scale, config)
+    n_tracks = int(valid.sum())
+    # keypoints whose track failed (chained mismatches merge tracks on repetitive texture):
+    # two-view triangulation of their verified matches, with the same checks
+    open_edges = ~valid[ea] & ~valid[eb]
+    if open_edges.any():
+        pair_labels = np.full(K, -1, np.int64)
+        e_a, e_b = ea[open_edges], eb[open_edges]
+        # each keypoint takes part in at most one two-view point
+        _, ua = np.unique(e_a, return_index=True)
+        keep = np.zeros(len(e_a), bool)
+        keep[ua] = True
+        e_a, e_b = e_a[keep], e_b[keep]
+        _, ub = np.unique(e_b, return_index=True)
+        e_a, e_b = e_a[ub], e_b[ub]
+        clash = np.isin(e_a, e_b)
+        e_a, e_b = e_a[~clash], e_b[~clash]
+        pair_labels[e_a] = K + np.arange(len(e_a))
+        pair_labels[e_b] = K + np.arange(len(e_a))
+        sel = pair_labels >= 0
+        lab = np.where(sel, pair_labels, -np.arange(1, K + 1))   # unmatched rows: singleton labels
+        strict = config.model_copy(update={"tri_min_parallax_deg": config.tri_fallback_min_parallax_deg})
+        p2, v2, t2 = _triangulate_tracks(lab, node_img, xy, cams, scale, strict)
+        points[v2], valid[v2], track_ids[v2] = p2[v2], True, t2[v2]
+    log.debug("pose index: %d keypoints from tracks, %d from two-view fallback", n_tracks, int(valid.sum()) - n_tracks)
 
     # VLAD vocabulary and global descriptors for retrieval
     g = np.random.default_rng(config.seed)

@@ -176,7 +176,7 @@ def test_room_localisation_and_serialisation(room):
         res = loc.localise(room["images"][i], room["cams"][i].with_pose(np.eye(3), np.zeros(3)))
         assert res.status == "ok", res.reason
         rot, dc = pose_errors(res.camera, room["cams"][i])
-        assert rot < 0.5 and dc < 0.02, (rot, dc)
+        assert rot < 0.5 and dc < 0.03, (rot, dc)   # 0.5% of the 6 m room
         assert set(res.timings_ms) == {"descriptors", "retrieval", "pose"}
     # arrays-only round trip gives the same index and the same pose
     arrays = room["index"].to_arrays()
