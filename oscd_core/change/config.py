@@ -1,0 +1,110 @@
+"""Settings of online change detection (METHOD.md §3, §4, §7), with named presets.
+
+Every constant of the paper or its official code is a named field here: the cue
+weights and SSIM window (§3), the change-value mapping, L_SSF, the Adam steps per
+frame and the past-frame sampling bias (§4), the refinement/offline budgets, and
+the baselines' thresholds (§7). Presets: `cpu` (2-core machine, sparse fusion
+path), `gpu` (CUDA, paper resolution).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+from ..errors import InputError
+from ..pose import PoseConfig
+
+
+class CueConfig(BaseModel):
+    """Change cues C = C_pix + C_feat (METHOD.md §3)."""
+
+    l1_weight: float = Field(0.8, description="weight of the mean-over-channels L1 term of C_pix")
+    dssim_weight: float = Field(0.2, description="weight of the (1 - SSIM) term of C_pix")
+    ssim_window: int = Field(11, description="SSIM Gaussian window size (px)")
+    ssim_sigma: float = Field(1.5, description="SSIM Gaussian window sigma (px); kornia's fixed value")
+    feature: str = Field("xfeat", description="dense feature plug-in: 'xfeat', 'sam2' or 'none'")
+    feature_weight: float = Field(1.0, description="C = C_pix + feature_weight * C_feat (paper: 1)")
+    feature_max_side: int = Field(640, description="images are fed to the feature extractor at most this large")
+    sam2_model: str = Field("facebook/sam2.1-hiera-tiny",
+                            description="SAM2 weights: a local folder or a HuggingFace id already in the cache")
+    sam2_input_size: int = Field(1024, description="square SAM2 input; aspect kept, zero-padded")
+    sam2_level: int = Field(-1, description="index into get_image_embeddings' levels (-1: the 256x64x64 one)")
+    eps: float = Field(1e-8, description="min-max normalisation epsilon")
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+
+
+class FusionConfig(BaseModel):
+    """Change representation, L_SSF and the online/refine/offline optimisation (METHOD.md §4)."""
+
+    value_offset: float = Field(0.5, description="c = max(0, value_offset + value_scale * d)")
+    value_scale: float = Field(0.28209479177387814, description="SH C0 = 0.2821 (official code)")
+    mask_threshold: float = Field(0.5, description="binary mask: m > mask_threshold")
+    regulariser: bool = Field(True, description="the log(1 + mean(M)^2) term of L_SSF (False: paper's ablation)")
+    n_iter: int = Field(16, description="Adam steps per incoming frame (paper: 16; speed/accuracy knob)")
+    current_frame_prob: float = Field(1 / 3, description="probability that a step uses the current frame")
+    lr: float = Field(0.0025, description="Adam learning rate of d (3DGS colour DC lr)")
+    beta1: float = 0.9
+    beta2: float = 0.999
+    adam_eps: float = Field(1e-15, description="Adam epsilon (3DGS)")
+    refine_steps: int = Field(3000, description="post-refinement: extra steps over all frames (fixed budget)")
+    offline_steps: int = Field(3000, description="offline mode: joint steps over all frames")
+    path: Literal["sparse", "autograd"] = Field("sparse", description="sparse blending weights or the rasteriser")
+    min_weight: float = Field(1e-3, description="blending weights below this are dropped from W_view")
+    seed: int = 0
+
+
+class BaselineConfig(BaseModel):
+    """Baselines of METHOD.md §7, on the same poses and cues."""
+
+    pairwise_threshold: float = Field(1.0, description="pairwise: changed where C > this (C in [0, 2])")
+    mv3dcd_ssim_threshold: float = Field(0.5, description="MV3DCD structure mask: SSIM < this")
+    mv3dcd_feature_threshold: float = Field(0.5, description="MV3DCD feature mask: normalised C_feat > this")
+    mv3dcd_steps: int = Field(1500, description="MV3DCD: Adam steps fitting the representation to its masks")
+    mv3dcd_lr: float = Field(0.01, description="MV3DCD fitting learning rate")
+    nearest_threshold: float = Field(1.0, description="nearest-reference: changed where C > this")
+
+
+class ChangeConfig(BaseModel):
+    """Everything the online change detector needs."""
+
+    cues: CueConfig = Field(default_factory=CueConfig)
+    fusion: FusionConfig = Field(default_factory=FusionConfig)
+    baselines: BaselineConfig = Field(default_factory=BaselineConfig)
+    pose: PoseConfig = Field(default_factory=PoseConfig)
+    max_side: int = Field(0, description="frames are processed at most this large (0: full size)")
+    render_backend: str = Field("torch", description="rasteriser backend of the reference renders")
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    keep_cues: bool = Field(False, description="return the cue maps with every FrameResult")
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "ChangeConfig":
+        try:
+            p = dict(CHANGE_PRESETS[name])
+        except KeyError:
+            raise InputError(f"unknown change-detection preset {name!r}; choose one of {sorted(CHANGE_PRESETS)}") from None
+        pose = PoseConfig.preset(p.pop("pose"))
+        cfg = cls(pose=pose, cues=CueConfig(**p.pop("cues", {})), fusion=FusionConfig(**p.pop("fusion", {})), **p)
+        return cfg.model_copy(update=overrides) if overrides else cfg
+
+    def with_fusion(self, **kw) -> "ChangeConfig":
+        return self.model_copy(update={"fusion": self.fusion.model_copy(update=kw)})
+
+
+CHANGE_PRESETS: dict[str, dict] = {
+    # 2-core CPU: frames up to 640 px (the 320x240 dev suite at full size), sparse fusion, XFeat cue
+    "cpu": {"pose": "cpu", "device": "cpu", "max_side": 640, "cues": {"feature_max_side": 640},
+            "fusion": {"path": "sparse"}},
+    # GPU: the paper's resolution class (1008x560), CUDA rasteriser when gsplat is present
+    "gpu": {"pose": "gpu", "device": "cuda", "max_side": 1008, "cues": {"feature_max_side": 1024},
+            "fusion": {"path": "sparse"}, "render_backend": "torch"},
+}
+
+
+def resolve_config(config: "ChangeConfig | str | None") -> ChangeConfig:
+    if config is None:
+        return ChangeConfig.preset("cpu")
+    if isinstance(config, str):
+        return ChangeConfig.preset(config)
+    return config

@@ -1,0 +1,223 @@
+"""Change cues between a real frame and the reference rendered at its pose (METHOD.md §3).
+
+Pixel cue C_pix = 0.8·|I_inf − I_ren|₁ (mean over channels) + 0.2·(1 − SSIM) with an
+11×11 Gaussian window (σ = 1.5, kornia), feature cue C_feat = Σ_d |f_inf − f_ren| on
+a dense feature grid, bilinearly upsampled; each min–max normalised on its own (the
+official code re-normalises C_feat with C_pix's range, an apparent bug), C = C_pix + C_feat.
+Dense features come from plug-ins chosen by name: `xfeat` (default), `sam2`, `none`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from ..errors import InputError
+from ..features import FeatureConfig, as_float_rgb, get_extractor
+from .config import CueConfig
+
+log = logging.getLogger(__name__)
+
+
+def _to_chw(image) -> torch.Tensor:
+    """H×W×3 array/tensor in [0, 1] → 1×3×H×W float32 tensor."""
+    if isinstance(image, torch.Tensor):
+        t = image.detach().float()
+        if t.dim() == 3 and t.shape[-1] == 3:
+            t = t.permute(2, 0, 1)
+        return t[None].contiguous()
+    return torch.from_numpy(np.ascontiguousarray(as_float_rgb(image))).permute(2, 0, 1)[None]
+
+
+def minmax(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """Min–max normalisation to [0, 1] of one map."""
+    lo, hi = x.min(), x.max()
+    return (x - lo) / (hi - lo + eps)
+
+
+def ssim_map(a: torch.Tensor, b: torch.Tensor, window: int = 11) -> torch.Tensor:
+    """Per-pixel SSIM (mean over channels) of two 1×3×H×W images, Gaussian window σ = 1.5."""
+    import kornia
+
+    return kornia.metrics.ssim(a, b, window, max_val=1.0, padding="same").mean(1)[0]
+
+
+def pixel_cue(inference, rendered, config: CueConfig | None = None, normalise: bool = True) -> torch.Tensor:
+    """C_pix (H×W) = l1_weight·mean_c|I_inf − I_ren| + dssim_weight·(1 − SSIM), min–max normalised."""
+    cfg = config or CueConfig()
+    a, b = _to_chw(inference), _to_chw(rendered)
+    if a.shape != b.shape:
+        raise InputError(f"pixel cue: image {tuple(a.shape[2:])} and render {tuple(b.shape[2:])} differ in size")
+    l1 = (a - b).abs().mean(1)[0]
+    c = cfg.l1_weight * l1 + cfg.dssim_weight * (1.0 - ssim_map(a, b, cfg.ssim_window))
+    return minmax(c, cfg.eps) if normalise else c
+
+
+# ---------------------------------------------------------------------------------------
+# dense feature plug-ins
+# ---------------------------------------------------------------------------------------
+class DenseFeatures(ABC):
+    """A dense feature extractor for the feature cue: image → h×w×C map covering it."""
+
+    name = "base"
+
+    @abstractmethod
+    def __call__(self, image: np.ndarray) -> torch.Tensor:
+        """h×w×C features of an H×W×3 float image in [0, 1]; the grid covers the whole image
+        (cells may extend past it when the extractor pads: see `valid_fraction`)."""
+
+    def valid_fraction(self, width: int, height: int) -> tuple[float, float]:
+        """Fraction (x, y) of the feature grid that covers the image (1 unless padded)."""
+        return 1.0, 1.0
+
+
+class XFeatDense(DenseFeatures):
+    """XFeat's dense 64-d descriptor map (H/8 × W/8), L2-normalised per cell."""
+
+    name = "xfeat"
+
+    def __init__(self, config: CueConfig):
+        fc = FeatureConfig(device=config.device, max_side=config.feature_max_side)
+        self.extractor = get_extractor(fc)
+
+    def __call__(self, image: np.ndarray) -> torch.Tensor:
+        return self.extractor.dense(image).float().cpu()
+
+
+class Sam2Dense(DenseFeatures):
+    """SAM2 image-encoder features (sam2.1-hiera-tiny: the 256×64×64 level) through
+    `transformers`, from a local folder or the HuggingFace cache — never a download.
+    Input: ImageNet-normalised, aspect kept, zero-padded to a square (not the official
+    code's distorted nearest resize)."""
+
+    name = "sam2"
+    MEAN = (0.485, 0.456, 0.406)
+    STD = (0.229, 0.224, 0.225)
+
+    def __init__(self, config: CueConfig, model=None):
+        self.config = config
+        self.size = int(config.sam2_input_size)
+        dev = config.device
+        self.device = torch.device("cuda" if (dev == "auto" and torch.cuda.is_available()) or dev == "cuda"
+                                   else "cpu")
+        self.model = model if model is not None else self._load(config.sam2_model)
+        self.model.to(self.device).eval()
+        self._pad = (1.0, 1.0)
+
+    @staticmethod
+    def _load(name: str):
+        try:
+            from transformers import Sam2Model
+        except Exception as exc:
+            raise InputError(f"the 'sam2' feature cue needs the 'transformers' package ({exc}); "
+                             "pip install transformers, or use --feature xfeat") from exc
+        try:
+            return Sam2Model.from_pretrained(name, local_files_only=True)
+        except Exception as exc:
+            raise InputError(f"SAM2 weights {name!r} are not available locally ({exc}); point "
+                             "cues.sam2_model at a local folder or put them in the HuggingFace cache") from exc
+
+    def _prepare(self, image: np.ndarray) -> tuple[torch.Tensor, tuple[float, float]]:
+        x = _to_chw(image)
+        h, w = x.shape[2:]
+        s = self.size / max(h, w)
+        nh, nw = max(1, round(h * s)), max(1, round(w * s))
+        x = F.interpolate(x, size=(nh, nw), mode="bilinear", align_corners=False, antialias=s < 1)
+        mean = torch.tensor(self.MEAN).view(1, 3, 1, 1)
+        std = torch.tensor(self.STD).view(1, 3, 1, 1)
+        x = (x - mean) / std
+        out = torch.zeros(1, 3, self.size, self.size)
+        out[:, :, :nh, :nw] = x
+        return out, (nw / self.size, nh / self.size)
+
+    @torch.inference_mode()
+    def __call__(self, image: np.ndarray) -> torch.Tensor:
+        x, self._pad = self._prepare(image)
+        p = next(self.model.parameters())
+        emb = self.model.get_image_embeddings(x.to(device=self.device, dtype=p.dtype))
+        f = emb[self.config.sam2_level] if isinstance(emb, (list, tuple)) else emb
+        return f[0].permute(1, 2, 0).float().cpu()
+
+    def valid_fraction(self, width: int, height: int) -> tuple[float, float]:
+        s = self.size / max(width, height)
+        return min(1.0, round(width * s) / self.size), min(1.0, round(height * s) / self.size)
+
+
+class NoFeatures(DenseFeatures):
+    """No feature cue: C = C_pix."""
+
+    name = "none"
+
+    def __call__(self, image: np.ndarray) -> torch.Tensor:
+        return torch.zeros(1, 1, 1)
+
+
+DENSE_FEATURES: dict[str, type[DenseFeatures]] = {"xfeat": XFeatDense, "sam2": Sam2Dense, "none": NoFeatures}
+_CACHE: dict[tuple, DenseFeatures] = {}
+_LOCK = threading.Lock()
+
+
+def get_dense_features(config: CueConfig | None = None) -> DenseFeatures:
+    """The dense feature plug-in named by `config.feature` (cached per configuration)."""
+    cfg = config or CueConfig()
+    if cfg.feature not in DENSE_FEATURES:
+        raise InputError(f"unknown feature cue {cfg.feature!r}; choose one of {sorted(DENSE_FEATURES)}")
+    key = (cfg.feature, cfg.device, cfg.feature_max_side, cfg.sam2_model, cfg.sam2_input_size)
+    with _LOCK:
+        if key not in _CACHE:
+            _CACHE[key] = DENSE_FEATURES[cfg.feature](cfg)
+        return _CACHE[key]
+
+
+def feature_cue(f_inf: torch.Tensor, f_ren: torch.Tensor, height: int, width: int,
+                valid: tuple[float, float] = (1.0, 1.0), eps: float = 1e-8, normalise: bool = True) -> torch.Tensor:
+    """C_feat (H×W): Σ_d |f_inf − f_ren| on the h×w grid, the part covering the image
+    (`valid` fractions) bilinearly upsampled to H×W, min–max normalised."""
+    d = (f_inf - f_ren).abs().sum(-1)
+    gh, gw = d.shape
+    vh, vw = max(1, round(gh * valid[1])), max(1, round(gw * valid[0]))
+    d = d[:vh, :vw]
+    up = F.interpolate(d[None, None], size=(height, width), mode="bilinear", align_corners=False)[0, 0]
+    return minmax(up, eps) if normalise else up
+
+
+@dataclass
+class ChangeCues:
+    """The cue maps of one frame (H×W float32): C_pix, C_feat and C = C_pix + w·C_feat."""
+
+    pixel: torch.Tensor
+    feature: torch.Tensor
+    combined: torch.Tensor
+    ssim: torch.Tensor | None = None   # raw SSIM map (the MV3DCD baseline thresholds it)
+
+    def numpy(self) -> dict[str, np.ndarray]:
+        return {k: getattr(self, k).numpy() for k in ("pixel", "feature", "combined")}
+
+
+def compute_cues(inference, rendered, config: CueConfig | None = None,
+                 features: DenseFeatures | None = None, keep_ssim: bool = False) -> ChangeCues:
+    """C_pix, C_feat and C of a frame against the reference rendered at its pose."""
+    cfg = config or CueConfig()
+    a, b = _to_chw(inference), _to_chw(rendered)
+    if a.shape != b.shape:
+        raise InputError(f"cues: image {tuple(a.shape[2:])} and render {tuple(b.shape[2:])} differ in size")
+    H, W = a.shape[2:]
+    s = ssim_map(a, b, cfg.ssim_window)
+    l1 = (a - b).abs().mean(1)[0]
+    cpix = minmax(cfg.l1_weight * l1 + cfg.dssim_weight * (1.0 - s), cfg.eps)
+    ext = features if features is not None else get_dense_features(cfg)
+    if isinstance(ext, NoFeatures) or cfg.feature_weight == 0:
+        cfeat = torch.zeros_like(cpix)
+    else:
+        ia = a[0].permute(1, 2, 0).numpy()
+        ib = b[0].permute(1, 2, 0).numpy()
+        fa, fb = ext(ia), ext(ib)
+        cfeat = feature_cue(fa, fb, H, W, ext.valid_fraction(W, H), cfg.eps)
+    comb = cpix + cfg.feature_weight * cfeat
+    return ChangeCues(cpix, cfeat, comb, s if keep_ssim else None)

@@ -1,0 +1,129 @@
+"""Multi-view fusion of change cues into R_change by optimising L_SSF (METHOD.md §4).
+
+Two interchangeable paths compute L_SSF and ∂L/∂d at a view:
+- `sparse` (the CPU fast path): with frozen geometry m = W_view·c is linear in c, so
+  W_view (pixels × Gaussians, CSR) is built once per frame from one forward
+  rasterisation, and a step is one sparse product, an element-wise loss with its
+  hand-written gradient, and one product with Wᵀ — no re-rasterisation;
+- `autograd` (the reference): rasterise R_change with `override_color = c` and
+  back-propagate through the rasteriser.
+Adam (explicit, so its state lives in the picklable `ChangeState`) updates d.
+Schedules: `fuse_frame` (online: n_iter steps, each on the current frame with
+probability 1/3, else a uniformly drawn frame of [0, k]), `optimise` (uniform over
+all frames: post-refinement and offline mode).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import torch
+from tqdm.auto import tqdm
+
+from ..camera import Camera
+from ..render import blend_weights, rasterize
+from .config import FusionConfig
+from .representation import ChangeState, ChangeView, change_values, ssf_loss
+
+log = logging.getLogger(__name__)
+
+
+def make_view(state: ChangeState, name: str, camera: Camera, cue: torch.Tensor,
+              min_weight: float | None = None) -> ChangeView:
+    """The fusion record of one frame: W_view from one forward pass of the frozen geometry."""
+    mw = state.config.min_weight if min_weight is None else min_weight
+    bw = blend_weights(state.geometry, camera, min_weight=mw)
+    return ChangeView.from_weights(name, camera, cue, bw)
+
+
+def loss_and_grad_sparse(view: ChangeView, d: torch.Tensor, config: FusionConfig) -> tuple[float, torch.Tensor]:
+    """L_SSF at `view` and ∂L/∂d by sparse products (explicit gradient)."""
+    W, WT = view.matrices()
+    x = config.value_offset + config.value_scale * d
+    c = x.clamp_min(0.0)
+    m = torch.mv(W, c)
+    M = torch.sigmoid(m.clamp(0.0, 1.0))
+    C = view.cue
+    P = m.numel()
+    mean_m = M.mean()
+    loss = (C * (1.0 - M)).mean()
+    g_M = -C
+    if config.regulariser:
+        loss = loss + torch.log1p(mean_m * mean_m)
+        g_M = g_M + 2.0 * mean_m / (1.0 + mean_m * mean_m)
+    inside = (m >= 0.0) & (m <= 1.0)
+    g_m = g_M * (M * (1.0 - M)) * inside / P
+    g_c = torch.mv(WT, g_m)
+    g_d = g_c * config.value_scale * (x >= 0.0)
+    return float(loss), g_d
+
+
+def loss_and_grad_autograd(state: ChangeState, view: ChangeView, d: torch.Tensor, backend: str = "torch"
+                           ) -> tuple[float, torch.Tensor]:
+    """L_SSF at `view` and ∂L/∂d by autograd through the rasteriser (the reference path)."""
+    cfg = state.config
+    dd = d.detach().clone().requires_grad_(True)
+    c = change_values(dd, cfg)
+    out = rasterize(state.geometry, view.camera, backend=backend, override_color=c[:, None])
+    m = out.color[..., 0].reshape(-1)
+    loss = ssf_loss(view.cue, m, cfg.regulariser)
+    loss.backward()
+    return float(loss.detach()), dd.grad.detach()
+
+
+def adam_update(state: ChangeState, grad: torch.Tensor) -> None:
+    """One Adam step on d (same arithmetic as torch.optim.Adam)."""
+    cfg = state.config
+    state.step += 1
+    b1, b2 = cfg.beta1, cfg.beta2
+    state.exp_avg.mul_(b1).add_(grad, alpha=1 - b1)
+    state.exp_avg_sq.mul_(b2).addcmul_(grad, grad, value=1 - b2)
+    bc1 = 1 - b1 ** state.step
+    bc2 = 1 - b2 ** state.step
+    denom = (state.exp_avg_sq.sqrt() / math.sqrt(bc2)).add_(cfg.adam_eps)
+    state.d.addcdiv_(state.exp_avg, denom, value=-cfg.lr / bc1)
+
+
+def fusion_step(state: ChangeState, i: int, path: str | None = None, backend: str = "torch") -> float:
+    """One Adam step of L_SSF at view i; returns the loss."""
+    path = path or state.config.path
+    view = state.views[i]
+    if path == "sparse":
+        loss, g = loss_and_grad_sparse(view, state.d, state.config)
+    elif path == "autograd":
+        loss, g = loss_and_grad_autograd(state, view, state.d, backend)
+    else:
+        raise ValueError(f"unknown fusion path {path!r}; choose 'sparse' or 'autograd'")
+    adam_update(state, g)
+    return loss
+
+
+def sample_online_view(state: ChangeState, k: int | None = None) -> int:
+    """Current frame k with probability `current_frame_prob`, else uniform over [0, k]."""
+    k = len(state.views) - 1 if k is None else k
+    if state.rng.random() < state.config.current_frame_prob:
+        return k
+    return int(state.rng.integers(0, k + 1))
+
+
+def fuse_frame(state: ChangeState, n_iter: int | None = None, path: str | None = None,
+               backend: str = "torch") -> list[float]:
+    """The online fusion of the newest view: n_iter steps with the 1/3 bias to it."""
+    n = state.config.n_iter if n_iter is None else n_iter
+    k = len(state.views) - 1
+    return [fusion_step(state, sample_online_view(state, k), path, backend) for _ in range(n)]
+
+
+def optimise(state: ChangeState, steps: int, path: str | None = None, backend: str = "torch",
+             progress: str | None = None) -> list[float]:
+    """`steps` Adam steps, each on a uniformly drawn view (post-refinement, offline mode)."""
+    if not state.views or steps <= 0:
+        return []
+    losses = []
+    it = range(steps)
+    if progress:
+        it = tqdm(it, desc=progress, unit="step", leave=False, disable=None)
+    for _ in it:
+        losses.append(fusion_step(state, int(state.rng.integers(0, len(state.views))), path, backend))
+    return losses

@@ -1,0 +1,326 @@
+"""Online scene change detection: the per-frame loop of METHOD.md §2–§4, refinement
+and the offline mode.
+
+For every incoming frame (RGB + intrinsics, pose unknown): localise against the pose
+index → one forward pass of R_ref at the estimated pose giving both the render and
+the sparse blending weights → change cues → n_iter Adam steps of L_SSF (sparse path)
+→ the mask m > 0.5. `OnlineDetector.process` does one frame; `detect_online` streams
+any iterable of frames (a folder, a folder being filled, a generator) and yields one
+`FrameResult` per frame as soon as it is computed. Unreadable and unlocalised frames
+are reported in their result, never raised. `refine` adds a fixed number of uniform
+steps over all frames; `detect_offline` optimises all frames jointly.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterable, Iterator, Literal
+
+import numpy as np
+import torch
+
+from ..camera import Camera, Frame
+from ..features import load_image
+from ..gaussians import Gaussians
+from ..render import BlendWeights, blend_weights
+from .config import ChangeConfig, resolve_config
+from .cues import ChangeCues, compute_cues, get_dense_features
+from .fusion import fuse_frame, optimise
+from .representation import ChangeState, ChangeView
+from .scene import IMAGE_SUFFIXES, ReferenceScene
+
+log = logging.getLogger(__name__)
+
+MODULES = ("descriptors", "retrieval", "pose", "render", "cues", "fusion", "mask")
+
+
+@dataclass
+class FrameResult:
+    """The outcome of one frame. `camera` has the estimated pose when status is 'ok';
+    `mask` is H×W bool (None when the frame got no mask); `cues` only on request."""
+
+    name: str
+    status: Literal["ok", "unlocalised", "unreadable"]
+    camera: Camera | None = None
+    mask: np.ndarray | None = None
+    cues: dict[str, np.ndarray] | None = None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+    reason: str = ""
+    inliers: int = 0
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "status": self.status, "reason": self.reason, "inliers": self.inliers,
+                "camera": None if self.camera is None else self.camera.to_dict(),
+                "timings_ms": {k: round(v, 3) for k, v in self.timings_ms.items()}}
+
+
+def _as_reference(reference) -> ReferenceScene:
+    if isinstance(reference, ReferenceScene):
+        return reference
+    if isinstance(reference, Gaussians):
+        return ReferenceScene(reference)
+    raise TypeError(f"reference must be a ReferenceScene or Gaussians, not {type(reference).__name__}")
+
+
+def _fit_size(image: np.ndarray, camera: Camera, max_side: int) -> tuple[np.ndarray, Camera]:
+    """Downscale the frame (and its camera) so its longer side is at most max_side;
+    rescale the camera when it was calibrated at another size."""
+    import cv2
+
+    h, w = image.shape[:2]
+    if (camera.width, camera.height) != (w, h):
+        camera = camera.resized(w, h)
+    if max_side and max(w, h) > max_side:
+        s = max_side / max(w, h)
+        nw, nh = max(1, round(w * s)), max(1, round(h * s))
+        image = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+        camera = camera.resized(nw, nh)
+    return image, camera
+
+
+class OnlineDetector:
+    """Online change detection over one inspection round (stateful, one frame at a time)."""
+
+    def __init__(self, reference, pose_index=None, config: ChangeConfig | str | None = None, localiser=None):
+        self.config = resolve_config(config)
+        self.reference = _as_reference(reference)
+        self.gaussians = self.reference.gaussians.detach().to("cpu")
+        self.state = ChangeState.create(self.gaussians, self.config.fusion)
+        self.pose_index = pose_index
+        self._localiser = localiser
+        self.features = get_dense_features(self.config.cues)
+        self.results: list[FrameResult] = []
+        self.cues: dict[str, ChangeCues] = {}     # kept when config.keep_cues (baselines need them)
+        self.images: dict[str, np.ndarray] = {}   # kept when config.keep_cues
+        self._sh_degree = self.gaussians.sh_degree
+
+    @property
+    def localiser(self):
+        if self._localiser is None:
+            if self.pose_index is None:
+                raise ValueError("OnlineDetector: no pose index given; pass pose_index or known poses")
+            from ..pose import Localiser
+
+            self._localiser = Localiser(self.pose_index, self.config.pose)
+        return self._localiser
+
+    # -- one frame -----------------------------------------------------------------------
+    def render_reference(self, camera: Camera) -> tuple[np.ndarray, BlendWeights]:
+        """R_ref at `camera`: the RGB render (H×W×3, black background) and the blending
+        weights of the same forward pass (un-truncated)."""
+        bw = blend_weights(self.gaussians, camera, min_weight=0.0)
+        center = torch.as_tensor(camera.center, dtype=self.gaussians.means.dtype)
+        colors = self.gaussians.colors(center, self._sh_degree)
+        rgb = bw.render(colors).clamp(0, 1).numpy()
+        return rgb, bw
+
+    def process(self, frame: Frame, camera: Camera | None = None, n_iter: int | None = None) -> FrameResult:
+        """Detect changes in one frame. `camera`: a known pose (skips localisation)."""
+        cfg = self.config
+        t = {k: 0.0 for k in MODULES}
+        if frame.image is None:
+            r = FrameResult(frame.name, "unreadable", reason=getattr(frame, "reason", "") or "image could not be read",
+                            timings_ms=t)
+            self.results.append(r)
+            return r
+        try:
+            image = np.asarray(frame.image, dtype=np.float32)
+            if image.ndim != 3 or image.shape[2] < 3:
+                raise ValueError(f"expected an H×W×3 image, got shape {image.shape}")
+            image = np.ascontiguousarray(image[..., :3])
+            image, intr = _fit_size(image, frame.camera, cfg.max_side)
+        except Exception as exc:
+            r = FrameResult(frame.name, "unreadable", reason=str(exc), timings_ms=t)
+            self.results.append(r)
+            return r
+
+        # 1. pose
+        if camera is not None:
+            cam = camera if (camera.width, camera.height) == (intr.width, intr.height) else \
+                camera.resized(intr.width, intr.height)
+            inliers = 0
+        else:
+            pr = self.localiser.localise(image, intr)
+            t.update({k: float(v) for k, v in pr.timings_ms.items() if k in t})
+            if not pr.ok:
+                log.info("frame %s unlocalised: %s", frame.name, pr.reason)
+                r = FrameResult(frame.name, "unlocalised", reason=pr.reason, timings_ms=t, inliers=pr.inliers)
+                self.results.append(r)
+                return r
+            cam, inliers = pr.camera, pr.inliers
+            if (cam.width, cam.height) != (intr.width, intr.height):
+                cam = cam.resized(intr.width, intr.height)
+
+        # 2. render + blending weights (one forward pass)
+        t0 = time.perf_counter()
+        rendered, bw = self.render_reference(cam)
+        if cfg.fusion.min_weight > 0:
+            keep = bw.weight >= cfg.fusion.min_weight
+            bw = BlendWeights(bw.pixel[keep], bw.gaussian[keep], bw.weight[keep], bw.height, bw.width, bw.n_gaussians)
+        t1 = time.perf_counter()
+        # 3. cues
+        cues = compute_cues(image, rendered, cfg.cues, self.features, keep_ssim=cfg.keep_cues)
+        t2 = time.perf_counter()
+        # 4. fusion
+        self.state.views.append(ChangeView.from_weights(frame.name, cam, cues.combined, bw))
+        fuse_frame(self.state, cfg.fusion.n_iter if n_iter is None else n_iter)
+        t3 = time.perf_counter()
+        # 5. mask
+        mask = self.state.mask(len(self.state.views) - 1)
+        t4 = time.perf_counter()
+        t.update(render=(t1 - t0) * 1e3, cues=(t2 - t1) * 1e3, fusion=(t3 - t2) * 1e3, mask=(t4 - t3) * 1e3)
+        if cfg.keep_cues:
+            self.cues[frame.name] = cues
+            self.images[frame.name] = image
+        r = FrameResult(frame.name, "ok", cam, mask, cues.numpy() if cfg.keep_cues else None, t, inliers=inliers)
+        self.results.append(r)
+        return r
+
+    # -- after the round -----------------------------------------------------------------
+    def masks(self) -> dict[str, np.ndarray]:
+        """Current masks of every localised frame."""
+        return self.state.masks()
+
+    def refine(self, extra_steps: int | None = None) -> dict[str, np.ndarray]:
+        """Post-refinement: a fixed number of extra steps uniformly over all frames
+        (default `fusion.refine_steps`), then the refined mask of every localised frame."""
+        n = self.config.fusion.refine_steps if extra_steps is None else int(extra_steps)
+        optimise(self.state, n, progress="refining change masks")
+        return self.state.masks()
+
+
+def detect_online(reference, pose_index, frames: Iterable[Frame], config: ChangeConfig | str | None = None,
+                  detector: OnlineDetector | None = None, poses: dict[str, Camera] | None = None,
+                  progress: bool = True) -> Iterator[FrameResult]:
+    """Stream one `FrameResult` per frame of `frames` (any iterable, consumed lazily).
+
+    `poses`: known cameras by frame name (skips localisation; benchmarks of fusion
+    alone). Pass `detector` to keep the state for `refine` afterwards."""
+    det = detector or OnlineDetector(reference, pose_index, config)
+    from tqdm.auto import tqdm
+
+    bar = tqdm(desc="online change detection", unit="frame", disable=None if progress else True, leave=False)
+    try:
+        for frame in frames:
+            r = det.process(frame, None if poses is None else poses.get(frame.name))
+            bar.update(1)
+            bar.set_postfix_str(f"{r.name}: {r.status}")
+            yield r
+    finally:
+        bar.close()
+
+
+def detect_offline(reference, pose_index, frames: Iterable[Frame], config: ChangeConfig | str | None = None,
+                   steps: int | None = None, poses: dict[str, Camera] | None = None,
+                   detector: OnlineDetector | None = None) -> tuple[list[FrameResult], dict[str, np.ndarray]]:
+    """Offline mode: localise and compute cues of all frames first, then optimise all of
+    them jointly (`fusion.offline_steps`, uniform sampling). Returns (per-frame results
+    without masks, masks by frame name)."""
+    det = detector or OnlineDetector(reference, pose_index, config)
+    results = [det.process(f, None if poses is None else poses.get(f.name), n_iter=0) for f in frames]
+    for r in results:
+        r.mask = None
+    n = det.config.fusion.offline_steps if steps is None else steps
+    optimise(det.state, n, progress="offline fusion")
+    return results, det.state.masks()
+
+
+def replay_online(geometry: Gaussians, views: list[ChangeView], config: ChangeConfig | str | None = None,
+                  n_iter: int | None = None) -> tuple[dict[str, np.ndarray], float, ChangeState]:
+    """Re-run only the online fusion on views already prepared (same poses and cues) with
+    another n_iter: masks, fusion seconds and the final state (benchmark sweeps)."""
+    cfg = resolve_config(config)
+    st = ChangeState.create(geometry, cfg.fusion)
+    masks = {}
+    t0 = time.perf_counter()
+    for v in views:
+        st.views.append(v)
+        fuse_frame(st, n_iter)
+        masks[v.name] = st.mask(len(st.views) - 1)
+    return masks, time.perf_counter() - t0, st
+
+
+# ---------------------------------------------------------------------------------------
+# frame sources
+# ---------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class UnreadableFrame:
+    """A frame whose image could not be read: `image` is None, `reason` says why."""
+
+    name: str
+    camera: Camera
+    reason: str
+    image: None = None
+
+
+def _is_image(p: Path) -> bool:
+    return p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")
+
+
+def frames_from_folder(path: str | Path, camera: Camera | dict[str, Camera], watch: bool = False,
+                       stop_marker: str = "DONE", timeout: float | None = 60.0, poll_s: float = 0.2
+                       ) -> Iterator[Frame | UnreadableFrame]:
+    """Frames of the images in a folder, in name order, with intrinsics `camera` (one for
+    all, or by image stem). With `watch`, keep waiting for new images (a folder being
+    filled) until the file `stop_marker` appears in it, or no new image arrived for
+    `timeout` seconds (None: forever). A file is read once its size is stable. Images
+    that cannot be read come as `UnreadableFrame`."""
+    from ..errors import InputError
+
+    folder = Path(path)
+    if not folder.is_dir() and not watch:
+        raise InputError(f"frame folder not found: {folder}")
+    seen: set[str] = set()
+    sizes: dict[str, int] = {}
+    last_new = time.monotonic()
+
+    def cam_for(stem: str) -> Camera:
+        if isinstance(camera, dict):
+            if stem not in camera:
+                raise InputError(f"no intrinsics for frame {stem!r}")
+            return camera[stem]
+        return camera
+
+    while True:
+        ready = []
+        if folder.is_dir():
+            for p in sorted(folder.iterdir()):
+                if p.name in seen or not _is_image(p):
+                    continue
+                if watch:
+                    size = p.stat().st_size
+                    if sizes.get(p.name) != size or size == 0:
+                        sizes[p.name] = size       # not stable yet: look again next poll
+                        continue
+                ready.append(p)
+        for p in ready:
+            seen.add(p.name)
+            last_new = time.monotonic()
+            try:
+                cam = cam_for(p.stem)
+            except InputError as exc:
+                yield UnreadableFrame(p.stem, Camera(1, 1, 0, 0, 1, 1), str(exc))
+                continue
+            try:
+                yield Frame(load_image(p), cam, p.stem)
+            except Exception as exc:
+                log.warning("unreadable frame %s: %s", p, exc)
+                yield UnreadableFrame(p.stem, cam, str(exc))
+        if not watch:
+            return
+        if (folder / stop_marker).exists() and not ready:
+            # one last look for images that were still being written
+            pending = [p for p in folder.iterdir() if _is_image(p) and p.name not in seen]
+            if not pending:
+                return
+        if timeout is not None and time.monotonic() - last_new > timeout:
+            log.info("frames_from_folder: no new image in %s for %.0f s: stopping", folder, timeout)
+            return
+        time.sleep(poll_s)

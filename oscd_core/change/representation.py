@@ -1,0 +1,162 @@
+"""The change representation R_change and the fusion loss L_SSF (METHOD.md §4).
+
+R_change keeps R_ref's geometry frozen (means, scales, rotations, opacities) and
+replaces colour by one learnable scalar d per Gaussian, with the official code's
+semantics: c = max(0, 0.5 + 0.2821·d) (d = 0 at the start, so nothing is flagged),
+m = Σ wᵢ cᵢ clamped to [0, 1], M̃ = sigmoid(m), binary mask m > 0.5, and
+L_SSF = mean(C·(1 − M̃)) + log(1 + mean(M̃)²). `ChangeState` is the picklable
+per-round state: d, its Adam moments and one `ChangeView` per localised frame
+(cue map + the sparse blending weights W_view, so a step re-rasterises nothing).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..camera import Camera
+from ..gaussians import Gaussians
+from ..render import BlendWeights
+from .config import FusionConfig
+
+
+def frozen_geometry(gaussians: Gaussians) -> Gaussians:
+    """R_ref's geometry with colours removed (degree-0 zero SH), detached, on the CPU."""
+    g = gaussians.detach().to("cpu")
+    return Gaussians(g.means.float(), g.log_scales.float(), g.quats.float(), g.opacity_logits.float(),
+                     torch.zeros(len(g), 1, 3), g.ids)
+
+
+def change_values(d: torch.Tensor, config: FusionConfig) -> torch.Tensor:
+    """Per-Gaussian change value c = max(0, offset + scale·d)."""
+    return torch.clamp_min(config.value_offset + config.value_scale * d, 0.0)
+
+
+def ssf_loss(cue: torch.Tensor, m: torch.Tensor, regulariser: bool = True) -> torch.Tensor:
+    """L_SSF(C, σ(clamp(m, 0, 1))); without `regulariser` only the data term (ablation)."""
+    M = torch.sigmoid(m.clamp(0.0, 1.0))
+    loss = (cue * (1.0 - M)).mean()
+    if regulariser:
+        loss = loss + torch.log1p(M.mean() ** 2)
+    return loss
+
+
+@dataclass
+class ChangeView:
+    """One localised frame in the fusion: its camera, flattened cue map C (H·W) and the
+    sparse blending weights as CSR arrays of W (H·W × N) and Wᵀ (N × H·W), int32 indices."""
+
+    name: str
+    camera: Camera
+    cue: torch.Tensor
+    crow: torch.Tensor
+    col: torch.Tensor
+    val: torch.Tensor
+    crow_t: torch.Tensor
+    col_t: torch.Tensor
+    val_t: torch.Tensor
+    n_gaussians: int
+    _W: torch.Tensor | None = field(default=None, repr=False, compare=False)
+    _WT: torch.Tensor | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def height(self) -> int:
+        return self.camera.height
+
+    @property
+    def width(self) -> int:
+        return self.camera.width
+
+    @property
+    def n_pixels(self) -> int:
+        return self.camera.height * self.camera.width
+
+    @property
+    def nnz(self) -> int:
+        return int(self.val.shape[0])
+
+    @classmethod
+    def from_weights(cls, name: str, camera: Camera, cue: torch.Tensor, bw: BlendWeights) -> "ChangeView":
+        P, N = bw.height * bw.width, bw.n_gaussians
+        pix, g, w = bw.pixel.long().cpu(), bw.gaussian.long().cpu(), bw.weight.float().cpu()
+        order = torch.argsort(pix, stable=True)          # already sorted by pixel: cheap
+        pix, g, w = pix[order], g[order], w[order]
+        crow = torch.zeros(P + 1, dtype=torch.int64)
+        crow[1:] = torch.cumsum(torch.bincount(pix, minlength=P), 0)
+        ot = torch.argsort(g, stable=True)
+        crow_t = torch.zeros(N + 1, dtype=torch.int64)
+        crow_t[1:] = torch.cumsum(torch.bincount(g, minlength=N), 0)
+        return cls(name, camera, cue.reshape(-1).float().contiguous(), crow.int(), g.int(), w.contiguous(),
+                   crow_t.int(), pix[ot].int(), w[ot].contiguous(), N)
+
+    def matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(W, Wᵀ) as torch sparse CSR tensors (built once, not pickled)."""
+        if self._W is None:
+            P, N = self.n_pixels, self.n_gaussians
+            self._W = torch.sparse_csr_tensor(self.crow, self.col, self.val, (P, N))
+            self._WT = torch.sparse_csr_tensor(self.crow_t, self.col_t, self.val_t, (N, P))
+        return self._W, self._WT
+
+    def render(self, values: torch.Tensor) -> torch.Tensor:
+        """m = W·values (H·W, unclamped)."""
+        W, _ = self.matrices()
+        return torch.mv(W, values)
+
+    def __getstate__(self):
+        s = dict(self.__dict__)
+        s["_W"] = s["_WT"] = None
+        return s
+
+
+@dataclass
+class ChangeState:
+    """Per-round fusion state: frozen geometry, d (N), Adam moments, the views seen so far.
+    Picklable, so a later stage can continue refining from it."""
+
+    geometry: Gaussians
+    config: FusionConfig
+    d: torch.Tensor
+    exp_avg: torch.Tensor
+    exp_avg_sq: torch.Tensor
+    step: int = 0
+    views: list[ChangeView] = field(default_factory=list)
+    rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
+
+    @classmethod
+    def create(cls, gaussians: Gaussians, config: FusionConfig | None = None) -> "ChangeState":
+        cfg = config or FusionConfig()
+        geo = frozen_geometry(gaussians)
+        n = len(geo)
+        z = lambda: torch.zeros(n, dtype=torch.float32)  # noqa: E731
+        return cls(geo, cfg, z(), z(), z(), 0, [], np.random.default_rng(cfg.seed))
+
+    def __len__(self) -> int:
+        return len(self.views)
+
+    @property
+    def names(self) -> list[str]:
+        return [v.name for v in self.views]
+
+    def values(self) -> torch.Tensor:
+        return change_values(self.d, self.config)
+
+    def change_map(self, i: int) -> torch.Tensor:
+        """m at view i (H×W, clamped to [0, 1])."""
+        v = self.views[i]
+        return v.render(self.values()).clamp(0, 1).reshape(v.height, v.width)
+
+    def mask(self, i: int) -> np.ndarray:
+        """Binary change mask m > threshold at view i (H×W bool)."""
+        return (self.change_map(i) > self.config.mask_threshold).numpy()
+
+    def masks(self) -> dict[str, np.ndarray]:
+        return {v.name: self.mask(i) for i, v in enumerate(self.views)}
+
+    def reset(self) -> None:
+        """Forget the optimisation (d and Adam moments to zero); keep the views."""
+        for t in (self.d, self.exp_avg, self.exp_avg_sq):
+            t.zero_()
+        self.step = 0
+        self.rng = np.random.default_rng(self.config.seed)
