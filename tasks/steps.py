@@ -487,7 +487,8 @@ def commit_round(site, round: int, outcome: OnlineOutcome, refined: Mapping[str,
     block = np.stack([refined[n] if n in refined else view.masks(round, i, "online")
                       for i, n in enumerate(stored)]) if stored else np.zeros((0, h, w), bool)
     online = {n: view.masks(round, i, "online") for i, n in enumerate(stored)}
-    metrics: dict[str, Any] = {"frames": len(stored), "localised": outcome.localised}
+    metrics: dict[str, Any] = {"frames": len(stored), "localised": outcome.localised,
+                               "inputs": {"frames_dir": source.folder, "gt_dir": source.gt_dir}}
     scores_online = evaluate_masks(online, stored, source.gt_dir, shape)
     scores_refined = evaluate_masks(dict(zip(stored, block)), stored, source.gt_dir, shape)
     if scores_refined:

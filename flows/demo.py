@@ -1,0 +1,117 @@
+"""`oscd demo` / `make demo`: the embedded end-to-end demonstration (issue 6).
+
+Generates the embedded synthetic site (exact ground truth) with 2 inspection rounds,
+runs `reference_survey` and both `inspection_round`s through Prefect (ephemeral local
+server, zero setup), prints per-round F1/mIoU against the ground truth and the
+history table, and writes the HTML report. Presets say how big the demo is; `demo`
+finishes in about 10 minutes on a 2-core CPU.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from oscd_core.errors import InputError
+
+log = logging.getLogger(__name__)
+
+SITE_ID = "demo-site"
+
+DEMO_PRESETS: dict[str, dict[str, Any]] = {
+    # the default: the synthetic `tiny` room (160×120, 12 + 6 views per round), a short CPU
+    # 3DGS schedule, the CPU change detector; ≈ 10 min on 2 cores
+    "demo": {"synth": "tiny", "capture": {},
+             "train": {"preset": "test", "iterations": 400},
+             "change": {"preset": "cpu", "pose": {"min_inliers": 20}}, "refine_steps": 300},
+    # the smallest: for tests of the demo command itself
+    "tiny": {"synth": "tiny", "capture": {},
+             "train": {"preset": "test", "iterations": 150, "max_side": 96},
+             "change": {"preset": "cpu", "pose": {"min_inliers": 15}}, "refine_steps": 50},
+}
+
+
+def demo_site_config(preset: str):
+    from oscd_core.synthetic import get_preset
+
+    p = DEMO_PRESETS[preset]
+    base = get_preset(p["synth"])
+    if not p["capture"]:
+        return base
+    return base.model_copy(update={"name": f"{base.name}_{preset}",
+                                   "capture": base.capture.model_copy(update=p["capture"])})
+
+
+def run_demo(out: str | Path, preset: str = "demo", seed: int = 0, echo: Callable[[str], None] = print,
+             prepare: Callable[[str], None] | None = None) -> dict:
+    """Run the whole demo into `out` (synthetic site, campaign store, report); returns the
+    JSON summary `{"rounds": [{round, f1, miou, frames, localised}], "store": path, ...}`."""
+    if preset not in DEMO_PRESETS:
+        raise InputError(f"unknown demo preset {preset!r}; choose one of {sorted(DEMO_PRESETS)}")
+    p = DEMO_PRESETS[preset]
+    out = Path(out).resolve()
+    store = out / "store"
+    t0 = time.perf_counter()
+    if prepare is not None:
+        prepare(str(store))
+
+    echo(f"[demo] 1/5 synthetic site ({p['synth']}, seed {seed}, 2 rounds) → {out / 'site'}")
+    from oscd_core.synthetic import cached_site, load_manifest
+
+    site_dir = cached_site(demo_site_config(preset), seed, rounds=2, cache_dir=out / "site")
+    manifest = load_manifest(site_dir)
+    echo(f"[demo]     {len(manifest['reference']['views'])} reference views, "
+         f"{[len(r['views']) for r in manifest['rounds']]} views per round, "
+         f"{[len(r['changes']) for r in manifest['rounds']]} changes per round ({time.perf_counter() - t0:.0f} s)")
+
+    # a fresh campaign each run (Prefect's cache in <store>/.prefect still skips an unchanged survey)
+    if (store / SITE_ID).exists():
+        shutil.rmtree(store / SITE_ID)
+    lock = store / ".locks" / f"{SITE_ID}.lock"
+    if lock.exists():
+        lock.unlink()
+    from flows import campaign
+
+    ref = site_dir / "reference_scene"
+    echo("[demo] 2/5 reference survey (COLMAP poses of the site → 3DGS → pose index → commit)")
+    t = time.perf_counter()
+    survey = campaign.reference_survey(SITE_ID, str(ref / "images"), str(store), colmap=str(ref / "sparse_gt"),
+                                       name="embedded synthetic site", train=p["train"])
+    echo(f"[demo]     {survey['gaussians']} Gaussians, PSNR train {survey['psnr_train']:.2f} dB, "
+         f"held-out {survey['psnr_heldout'] or float('nan'):.2f} dB ({time.perf_counter() - t:.0f} s)")
+
+    rounds = []
+    for i, r in enumerate(manifest["rounds"], start=1):
+        echo(f"[demo] {2 + i}/5 inspection round {i}: online detection → post-refinement → commit + tag")
+        t = time.perf_counter()
+        res = campaign.inspection_round(SITE_ID, str(site_dir / r["inference_dir"] / "images"), str(store),
+                                        gt=str(site_dir / r["gt_mask_dir"]), change=p["change"],
+                                        refine_steps=p["refine_steps"])
+        row = {"round": res["round"], "f1": res.get("f1"), "miou": res.get("miou"), "f1_online": res.get("f1_online"),
+               "miou_online": res.get("miou_online"), "frames": res["frames"], "localised": res["localised"],
+               "seconds": round(time.perf_counter() - t, 1)}
+        rounds.append(row)
+        echo(f"[demo]     round {row['round']}: F1 {_f(row['f1'])} (online {_f(row['f1_online'])}), "
+             f"mIoU {_f(row['miou'])}, {row['localised']}/{row['frames']} frames localised ({row['seconds']:.0f} s)")
+
+    echo("[demo] 5/5 history and report")
+    from flows.commands.campaign import history_rows, print_history_table
+    from flows.report import write_report
+    from storage import CampaignStore
+
+    site = CampaignStore(store).site(SITE_ID)
+    print_history_table(history_rows(site), echo=echo)
+    pages = write_report(site, out / "report")
+    seconds = time.perf_counter() - t0
+    echo(f"[demo] report: {pages[0]}")
+    echo(f"[demo] done in {seconds / 60:.1f} min; store {store}")
+    return {"rounds": [{k: row[k] for k in ("round", "f1", "miou", "frames", "localised")} for row in rounds],
+            "store": str(store), "site": SITE_ID, "report": str(pages[0]), "seconds": round(seconds, 1),
+            "details": rounds}
+
+
+def _f(v) -> str:
+    return "n/a" if v is None else f"{v:.3f}"

@@ -1,0 +1,182 @@
+"""Campaign flows end to end on the `tiny` synthetic site under `prefect_test_harness`:
+reference_survey, inspection_round on a folder being filled (batch commits while it
+runs), the failure/re-run case (post-refinement fails once; the re-run takes the online
+stage from Prefect's cache), one writer per site; plus the plain stage functions."""
+
+from __future__ import annotations
+
+import shutil
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import campaign_helpers as ch
+from oscd_core.errors import InputError, StoreError
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _prefect():
+    ch.prefect_harness()
+
+
+# ---------------------------------------------------------------------------------------
+# plain functions (no Prefect)
+# ---------------------------------------------------------------------------------------
+def test_check_image_folder_errors(tmp_path):
+    from tasks.steps import check_image_folder
+
+    with pytest.raises(InputError, match="not found"):
+        check_image_folder(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="no images"):
+        check_image_folder(tmp_path / "empty")
+    images, _ = ch.round_dirs(1)
+    bad = tmp_path / "bad"
+    shutil.copytree(images, bad)
+    first = sorted(bad.iterdir())[0]
+    first.write_bytes(first.read_bytes()[: first.stat().st_size // 2])   # truncated PNG
+    with pytest.raises(InputError, match="cannot read image"):
+        check_image_folder(bad)
+    with pytest.raises(InputError, match="this site's camera is 320x240"):
+        check_image_folder(images, expected_size=(320, 240))
+    assert len(check_image_folder(images, expected_size=(160, 120))) == 6
+
+
+def test_mask_scores():
+    from tasks.steps import mask_scores
+
+    a = np.zeros((4, 4), bool)
+    assert mask_scores(a, a) == (1.0, 1.0)
+    b = a.copy()
+    b[:2] = True
+    c = a.copy()
+    c[:1] = True
+    iou, f1 = mask_scores(c, b)
+    assert iou == pytest.approx(0.5) and f1 == pytest.approx(2 / 3)
+
+
+# ---------------------------------------------------------------------------------------
+# flows
+# ---------------------------------------------------------------------------------------
+def test_reference_survey_end_to_end(tmp_path):
+    from storage import CampaignStore
+
+    root = ch.surveyed_store(tmp_path / "store")
+    site = CampaignStore(root).site(ch.SITE)
+    assert site.completed_rounds() == [0]
+    head = site.history()[0]
+    assert head.stage == "survey" and head.round == 0 and head.flow_run_id and "round-000" in head.tags
+    splat = site.reference_splat()
+    assert len(splat) > 100
+    arrays, attrs = site.pose_index()
+    assert len(arrays["names"]) == 12 and attrs["attrs"]["images"] == 12
+    cam = site.view().cameras()["default"]
+    assert (cam.width, cam.height) == (160, 120)
+
+
+def _feed(src: Path, dst: Path, delay: float = 0.4) -> threading.Thread:
+    """Copy frames into `dst` one by one (a capture in progress), then write DONE."""
+    def run():
+        for p in sorted(src.iterdir()):
+            tmp = dst / f".{p.name}.part"
+            shutil.copy(p, tmp)
+            tmp.rename(dst / p.name)
+            time.sleep(delay)
+        (dst / "DONE").write_text("")
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return t
+
+
+def test_inspection_round_watches_a_folder_being_filled(tmp_path):
+    from flows.campaign import inspection_round
+    from storage import CampaignStore
+
+    root = ch.surveyed_store(tmp_path / "store")
+    images, gt = ch.round_dirs(1)
+    incoming = tmp_path / "incoming"
+    incoming.mkdir()
+    feeder = _feed(images, incoming)
+    out = inspection_round(ch.SITE, str(incoming), str(root), watch=True, timeout=120, gt=str(gt),
+                           change=ch.CHANGE, refine_steps=ch.REFINE_STEPS, batch_frames=4)
+    feeder.join()
+    assert out["round"] == 1 and out["frames"] == 6
+    assert 0 <= out["f1"] <= 1 and "miou" in out
+    site = CampaignStore(root).site(ch.SITE)
+    assert site.completed_rounds() == [0, 1]
+    summary = site.round_summary(1)
+    assert summary.status == "complete" and summary.stages == ["detect", "refine"] and summary.frames == 6
+    assert all(f.refined_fraction is not None for f in summary.frame_changes)
+    # the online stage committed its masks in batches while it ran: start, 4 frames, 2 frames, done
+    detect = [c for c in site.history() if c.stage == "detect"]
+    assert [c.metadata.get("batch") for c in reversed(detect)] == [0, 1, 2, 2]
+    assert site.history()[0].stage == "refine" and "round-001" in site.history()[0].tags
+    assert site.masks(1, 0, "refined").shape == (120, 160)
+
+
+def test_failed_refinement_rerun_skips_detection(tmp_path, monkeypatch):
+    from prefect.client.orchestration import get_client
+
+    from flows.campaign import inspection_round
+    from storage import CampaignStore
+    from tasks import steps
+
+    root = ch.surveyed_store(tmp_path / "store")
+    images, gt = ch.round_dirs(1)
+    calls = {"detect": 0, "refine": 0}
+    real_detect, real_refine = steps.detect_round, steps.refine_round
+
+    def counting_detect(*a, **kw):
+        calls["detect"] += 1
+        return real_detect(*a, **kw)
+
+    def failing_once_refine(*a, **kw):
+        calls["refine"] += 1
+        if calls["refine"] == 1:
+            raise RuntimeError("post-refinement crashed (injected)")
+        return real_refine(*a, **kw)
+
+    monkeypatch.setattr(steps, "detect_round", counting_detect)
+    monkeypatch.setattr(steps, "refine_round", failing_once_refine)
+    kwargs = dict(gt=str(gt), change=ch.CHANGE, refine_steps=ch.REFINE_STEPS, batch_frames=4)
+    failed = inspection_round(ch.SITE, str(images), str(root), return_state=True, **kwargs)
+    assert failed.is_failed() and "injected" in failed.message
+    site = CampaignStore(root).site(ch.SITE)
+    assert site.completed_rounds() == [0]                 # nothing tagged
+    assert site.rounds()[0].stages == ["detect"]           # the online stage's commits stay
+    n_commits = len(site.history())
+
+    # `oscd retry FLOW_RUN_ID`: the same flow with the recorded parameters
+    from flows.commands.campaign import retry
+
+    retry(str(failed.state_details.flow_run_id), store=str(root))
+    assert calls == {"detect": 1, "refine": 2}             # detection did not run again
+    assert site.completed_rounds() == [0, 1]
+    assert [c.stage for c in site.history()[: len(site.history()) - n_commits]] == ["refine"]
+    with get_client(sync_client=True) as client:
+        runs = [r for r in client.read_flow_runs() if r.parameters.get("store") == str(root)]
+        assert sorted(r.state_name for r in runs) == ["Completed", "Failed"]
+        rerun = next(r for r in runs if r.state_name == "Completed")
+        from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
+
+        tasks = client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[rerun.id])))
+    states = {t.name.rsplit("-", 1)[0]: t.state_name for t in tasks}
+    assert states["detect-online"] == "Cached" and states["post-refine"] == "Completed"
+
+
+def test_second_writer_gets_one_clear_error(tmp_path):
+    from flows.campaign import inspection_round
+    from storage import CampaignStore
+
+    root = ch.surveyed_store(tmp_path / "store")
+    images, _ = ch.round_dirs(1)
+    site = CampaignStore(root).site(ch.SITE)
+    before = len(site.history())
+    with site.writing(owner="another-round"):
+        with pytest.raises(StoreError, match="is being written by .*another-round"):
+            inspection_round(ch.SITE, str(images), str(root), change=ch.CHANGE)
+    assert len(site.history()) == before
