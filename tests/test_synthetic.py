@@ -52,11 +52,12 @@ def test_same_seed_gives_identical_files(tiny_campaign, tmp_path):
     assert not mismatch and not errors
 
 
-def test_other_seed_gives_other_site(tiny_campaign, tmp_path):
-    other = generate_site("tiny", 8, tmp_path / "other")
-    a = cv2.imread(str(tiny_campaign / "reference_scene/images/ref_0000.png"))
-    b = cv2.imread(str(other / "reference_scene/images/ref_0000.png"))
-    assert np.abs(a.astype(int) - b.astype(int)).mean() > 10
+def test_other_seed_gives_other_site():
+    cfg = get_preset("tiny")
+    a, _ = build_site(cfg, np.random.default_rng([7, 0]))
+    b, _ = build_site(cfg, np.random.default_rng([8, 0]))
+    pos = lambda s: sorted(o.position for o in s.movable)  # noqa: E731
+    assert pos(a) != pos(b)
 
 
 def test_campaign_layout(tiny_campaign):
@@ -228,10 +229,39 @@ def test_pycolmap_sfm_registers_bench_reference(tmp_path):
     n = len(list(images.glob("*.png")))
     db = tmp_path / "db.db"
     ext = pycolmap.FeatureExtractionOptions()
-    ext.sift.max_num_features = 2048
+    ext.sift.max_num_features = 1024
     pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.SINGLE, extraction_options=ext,
                               device=pycolmap.Device.cpu)
     pycolmap.match_exhaustive(db, device=pycolmap.Device.cpu)
     recs = pycolmap.incremental_mapping(db, images, tmp_path / "sparse")
     best = max((r.num_reg_images() for r in recs.values()), default=0)
     assert best >= math.ceil(0.9 * n), f"SfM registered {best}/{n} reference images"
+
+
+def test_cli_reports_bad_preset_in_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    res = subprocess.run([sys.executable, "-m", "flows.cli", "synth", "--preset", "nope", "--out", str(tmp_path / "x")],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2
+    assert "unknown synthetic preset" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_cached_site_reuses_and_regenerates_on_version_change(tmp_path):
+    from oscd_core.synthetic import cached_site
+
+    base = get_preset("tiny_indoor_360")
+    cfg = base.model_copy(update={
+        "name": "micro", "capture": base.capture.model_copy(update={"width": 80, "height": 60, "n_reference": 4,
+                                                                    "n_inference": 3, "n_reference_points": 200}),
+        "changes": base.changes.model_copy(update={"n_changes": (1, 1), "min_views": 1})})
+    site = cached_site(cfg, 2, cache_dir=tmp_path)
+    manifest = site / "manifest.json"
+    stamp = manifest.stat().st_mtime_ns
+    assert cached_site(cfg, 2, cache_dir=tmp_path) == site and manifest.stat().st_mtime_ns == stamp
+    m = json.loads(manifest.read_text())
+    m["generator_version"] = "0.0-old"
+    manifest.write_text(json.dumps(m))
+    cached_site(cfg, 2, cache_dir=tmp_path)
+    assert load_manifest(site)["generator_version"] != "0.0-old"

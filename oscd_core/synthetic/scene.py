@@ -441,6 +441,6 @@ def _outdoor(config: SynthConfig, rng, tb: TextureBankBuilder, object_textures) 
     if config.mode == "360":
         region, target = Region("disc", (0.0, 0.0, 3.6)), (0.0, 0.0, 0.4)
     else:
-        region, target = Region("rect", (-4.5, -0.5, 4.5, 4.5)), (0.0, 2.0, 0.4)
+        region, target = Region("rect", (-4.0, -0.3, 4.0, 4.5)), (0.0, 2.0, 0.3)
     light = Light("sun", sun, color=(0.8, 0.77, 0.7), ambient=(0.3, 0.33, 0.38))
     return SiteState(tuple(objs), light, True, region, target, object_textures)
