@@ -154,6 +154,9 @@ class NoFeatures(DenseFeatures):
 
     name = "none"
 
+    def __init__(self, config: CueConfig | None = None):
+        self.config = config
+
     def __call__(self, image: np.ndarray) -> torch.Tensor:
         return torch.zeros(1, 1, 1)
 

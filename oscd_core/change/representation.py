@@ -11,6 +11,7 @@ per-round state: d, its Adam moments and one `ChangeView` per localised frame
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -95,6 +96,7 @@ class ChangeView:
         """(W, Wᵀ) as torch sparse CSR tensors (built once, not pickled)."""
         if self._W is None:
             P, N = self.n_pixels, self.n_gaussians
+            warnings.filterwarnings("ignore", message="Sparse (CSR tensor support|invariant checks)")
             self._W = torch.sparse_csr_tensor(self.crow, self.col, self.val, (P, N))
             self._WT = torch.sparse_csr_tensor(self.crow_t, self.col_t, self.val_t, (N, P))
         return self._W, self._WT
