@@ -72,7 +72,7 @@ def test_reference_survey_end_to_end(tmp_path):
     splat = site.reference_splat()
     assert len(splat) > 100
     arrays, attrs = site.pose_index()
-    assert len(arrays["names"]) == 12 and attrs["attrs"]["images"] == 12
+    assert len(arrays["names"]) == 12 and attrs["images"] == 12
     cam = site.view().cameras()["default"]
     assert (cam.width, cam.height) == (160, 120)
 
