@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from contextlib import ExitStack, contextmanager, nullcontext
 from pathlib import Path
 
 from prefect import flow
@@ -23,6 +24,53 @@ from tasks import FrameSource, RoundConfig, SurveyConfig, steps
 
 SURVEY_FLOW = "reference-survey"
 ROUND_FLOW = "inspection-round"
+
+
+def dask_task_runner(dask: str | None, gpus: int = 1):
+    """A prefect-dask task runner: "local" = a LocalCluster of one worker process holding
+    `gpus` units of the `GPU` resource, else the address of a Dask scheduler (whose
+    workers declare `--resources GPU=n`). None: Prefect's default thread pool."""
+    if not dask:
+        return None
+    try:
+        from prefect_dask import DaskTaskRunner
+    except ImportError:
+        from oscd_core.errors import InputError
+
+        raise InputError("running stages on Dask needs prefect-dask: pip install 'oscd[dask]'") from None
+    if dask == "local":
+        return DaskTaskRunner(cluster_kwargs={"n_workers": 1, "threads_per_worker": 1, "processes": True,
+                                              "resources": {"GPU": gpus}, "dashboard_address": None})
+    return DaskTaskRunner(address=dask)
+
+
+def _on_dask() -> bool:
+    from prefect.context import FlowRunContext
+
+    ctx = FlowRunContext.get()
+    return ctx is not None and type(ctx.task_runner).__name__ == "DaskTaskRunner"
+
+
+def gpu_stage():
+    """Around the `.submit()` of a GPU stage: on Dask it needs one `GPU` resource unit, so
+    two GPU stages never share a card; elsewhere a no-op."""
+    if not _on_dask():
+        return nullcontext()
+    import dask
+
+    return dask.annotate(resources={"GPU": 1})
+
+
+@contextmanager
+def one_writer(site, run_id: str | None):
+    """At most one flow per site: the site's flow lock for the whole run, plus the store's
+    writer lock when the stages run in this process (on Dask the stages, in other
+    processes, take the store lock per stage)."""
+    with ExitStack() as stack:
+        stack.enter_context(steps.flow_lock(site, run_id))
+        if not _on_dask():
+            stack.enter_context(site.writing(owner=run_id))
+        yield site
 
 
 def _run_id() -> str | None:
@@ -52,10 +100,11 @@ def reference_survey(site: str, images: str, store: str, colmap: str | None = No
     run_id = _run_id()
     config = SurveyConfig(sfm=sfm, train=train, pose=pose)
     s = steps.open_site(store, site, create=True, name=name)
-    with s.writing(owner=run_id):
+    with one_writer(s, run_id):
         cams = tasks.reconstruct_cameras(str(images), colmap, _workdir(store, site), config.sfm,
                                          folder_fingerprint(images))
-        trained = tasks.train_reference.submit(cams, config.train)
+        with gpu_stage():
+            trained = tasks.train_reference.submit(cams, config.train)
         index = tasks.build_pose_index.submit(cams, config.pose)
         snapshot = tasks.commit_reference(s, trained, index, cams, run_id, steps.config_hash(config),
                                           {"cameras_s": cams.seconds})
@@ -75,15 +124,17 @@ def inspection_round(site: str, source: str, store: str, round: int | None = Non
     src = FrameSource(folder=str(source), watch=watch, stop_marker=stop_marker, count=count, timeout=timeout,
                       gt_dir=gt)
     config = RoundConfig(change=change, refine_steps=refine_steps, batch_frames=batch_frames)
-    with s.writing(owner=run_id):
+    with one_writer(s, run_id):
         k = round or steps.next_round(s)
         snapshot = steps.reference_snapshot(s, k)
-        outcome = tasks.detect_online(s, k, snapshot, src, config, run_id)
-        refined = tasks.refine(s, snapshot, outcome, config)
+        with gpu_stage():
+            outcome = tasks.detect_online.submit(s, k, snapshot, src, config, run_id).result()
+        with gpu_stage():
+            refined = tasks.refine.submit(s, snapshot, outcome, config)
         metrics = tasks.commit_round(s, k, outcome, refined, src, run_id, steps.config_hash(config),
                                      {"online_s": outcome.seconds})
     return {"site": site, "round": k, "frames": outcome.frames, "localised": outcome.localised,
-            **{key: v for key, v in metrics.items() if key != "per_frame"}}
+            **{key: v for key, v in metrics.items() if key not in ("per_frame", "inputs")}}
 
 
 FLOWS = {SURVEY_FLOW: reference_survey, ROUND_FLOW: inspection_round}

@@ -148,6 +148,19 @@ def open_site(root: str | Path, site_id: str, create: bool = False, name: str | 
     return store.site(site_id)
 
 
+def flow_lock(site, owner: str | None = None):
+    """The lock that admits one flow per site (next to the store's writer lock)."""
+    from storage import SiteLock
+
+    return SiteLock(site.campaign.lock_dir / f"{site.id}.flow.lock", site.id, owner=owner)
+
+
+def check_site_free(site) -> None:
+    """StoreError now when a flow or another writer holds the site."""
+    with flow_lock(site, "check"), site.writing(owner="check"):
+        pass
+
+
 def site_camera(site) -> Camera:
     """The intrinsics of the site's camera (identity pose) as recorded by the survey."""
     cams = site.view().cameras()

@@ -180,3 +180,18 @@ def test_second_writer_gets_one_clear_error(tmp_path):
         with pytest.raises(StoreError, match="is being written by .*another-round"):
             inspection_round(ch.SITE, str(images), str(root), change=ch.CHANGE)
     assert len(site.history()) == before
+
+
+def test_inspection_round_on_a_dask_cluster_with_a_gpu_resource(tmp_path):
+    """Scale-out option (prefect-dask, optional): the stages run in a Dask worker process
+    that holds one `GPU` resource unit; GPU stages each need one, so they never share it."""
+    pytest.importorskip("prefect_dask", reason="optional dependency: pip install 'oscd[dask]'")
+    from flows.campaign import dask_task_runner, inspection_round
+    from storage import CampaignStore
+
+    root = ch.surveyed_store(tmp_path / "store")
+    images, gt = ch.round_dirs(1)
+    run = inspection_round.with_options(task_runner=dask_task_runner("local", gpus=1))
+    out = run(ch.SITE, str(images), str(root), gt=str(gt), change=ch.CHANGE, refine_steps=ch.REFINE_STEPS)
+    assert out["round"] == 1 and out["frames"] == 6
+    assert CampaignStore(root).site(ch.SITE).completed_rounds() == [0, 1]

@@ -91,9 +91,14 @@ def _open_site(root: str, site: str):
 
 
 def _check_free(site) -> None:
-    """StoreError now (before any flow starts) when another process writes the site."""
-    with site.writing(owner="oscd-cli-check"):
-        pass
+    """StoreError now (before any flow starts) when another flow or process writes the site."""
+    from tasks.steps import check_site_free
+
+    check_site_free(site)
+
+
+DASK_OPT = typer.Option(None, "--dask", help="run the stages on Dask (prefect-dask): 'local' or a scheduler "
+                                              "address; GPU stages take one 'GPU' resource each")
 
 
 def _echo_json(obj, path: Optional[Path] = None) -> None:
@@ -121,6 +126,7 @@ def site_create(
     train: str = typer.Option("cpu", "--train", help="3DGS training preset (cpu, gpu, paper, test)"),
     pose: str = typer.Option("cpu", "--pose", help="pose-index preset (cpu, gpu)"),
     sfm: str = typer.Option("cpu", "--sfm", help="SfM preset (cpu, gpu)"),
+    dask: Optional[str] = DASK_OPT,
     store: Optional[str] = STORE_OPT,
 ) -> None:
     """Create a site and run its reference survey: SfM → 3DGS → pose index → commit."""
@@ -141,7 +147,9 @@ def site_create(
                              "choose another name or run rounds on it (oscd round run)")
         _check_free(s)
     flows = _flows(root)
-    out = flows.reference_survey(name, str(images.resolve()), root, colmap=str(colmap.resolve()) if colmap else None,
+    runner = flows.dask_task_runner(dask)
+    survey = flows.reference_survey.with_options(task_runner=runner) if runner else flows.reference_survey
+    out = survey(name, str(images.resolve()), root, colmap=str(colmap.resolve()) if colmap else None,
                                  name=title, sfm=sfm, train=train, pose=pose)
     typer.echo(f"site {name}: reference survey committed ({out['images']} images, {out['gaussians']} Gaussians, "
                f"PSNR {out['psnr_train']:.2f} dB) in {root}")
@@ -184,6 +192,7 @@ def round_run(
     gt: Optional[Path] = typer.Option(None, "--gt", help="ground-truth masks (default: ../../gt_mask when present)"),
     change: str = typer.Option("cpu", "--change", help="change-detection preset (cpu, gpu)"),
     refine_steps: Optional[int] = typer.Option(None, "--refine-steps", help="post-refinement steps"),
+    dask: Optional[str] = DASK_OPT,
     store: Optional[str] = STORE_OPT,
 ) -> None:
     """Run the next inspection round of a site: online detection → post-refinement → commit + tag."""
@@ -205,7 +214,9 @@ def round_run(
         raise InputError(f"ground-truth folder not found: {gt}")
     _check_free(s)
     flows = _flows(root)
-    out = flows.inspection_round(site, str(images.resolve()), root, watch=watch, stop_marker=stop_marker,
+    runner = flows.dask_task_runner(dask)
+    run = flows.inspection_round.with_options(task_runner=runner) if runner else flows.inspection_round
+    out = run(site, str(images.resolve()), root, watch=watch, stop_marker=stop_marker,
                                  count=count, timeout=timeout, gt=str(gt.resolve()) if gt else None,
                                  change=change, refine_steps=refine_steps)
     score = f", F1 {out['f1']:.3f}, mIoU {out['miou']:.3f}" if "f1" in out else ""
