@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from ..camera import Camera, rotmat_to_quat
+from ..camera import Camera, write_colmap_text
 from ..errors import InputError
 from .changes import sample_distractors, sample_round_changes
 from .presets import SynthConfig, get_preset
@@ -118,30 +118,6 @@ def _render_capture(state: SiteState, cams: list[Camera], names: list[str], tex:
             ids.append(oid)
             ids_pre.append(ipre)
     return images, depths, ids, ids_pre
-
-
-def write_colmap_text(path: Path, cameras: dict[str, Camera], points: np.ndarray, colors: np.ndarray) -> None:
-    """COLMAP text model, one PINHOLE camera per image (the format of
-    `oscd_core.camera.write_colmap_text`, which under numpy 2 writes `np.float64(...)`
-    reprs that COLMAP cannot parse; this one writes plain floats)."""
-    path.mkdir(parents=True, exist_ok=True)
-    names = sorted(cameras)
-    f64 = lambda v: repr(float(v))  # noqa: E731
-    with open(path / "cameras.txt", "w") as f:
-        f.write("# CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n")
-        for i, n in enumerate(names, 1):
-            c = cameras[n]
-            f.write(f"{i} PINHOLE {c.width} {c.height} {f64(c.fx)} {f64(c.fy)} {f64(c.cx)} {f64(c.cy)}\n")
-    with open(path / "images.txt", "w") as f:
-        f.write("# IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME\n# POINTS2D[] as (X, Y, POINT3D_ID)\n")
-        for i, n in enumerate(names, 1):
-            c = cameras[n]
-            vals = " ".join(f64(v) for v in list(rotmat_to_quat(c.R)) + list(c.t))
-            f.write(f"{i} {vals} {i} {n}\n\n")
-    with open(path / "points3D.txt", "w") as f:
-        f.write("# POINT3D_ID, X, Y, Z, R, G, B, ERROR, TRACK[]\n")
-        for i, (p, c) in enumerate(zip(points, colors), 1):
-            f.write(f"{i} {p[0]:.6f} {p[1]:.6f} {p[2]:.6f} {int(c[0])} {int(c[1])} {int(c[2])} 0\n")
 
 
 def _config_hash(config: SynthConfig) -> str:
