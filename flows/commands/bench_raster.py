@@ -1,8 +1,9 @@
 """`oscd bench raster`: the torch (packed pairs) rasteriser against the tiles baseline.
 
-One row per (backend, width, height, n_gaussians): medians of ≥ 5 timed runs after a
-warm-up, each row in a fresh process so that its peak RSS is its own. `--device cuda`
-compares `torch` and `gsplat` on a GPU. Prints a table and writes JSON {"rows": [...]}.
+One row per (backend, width, height, n_gaussians): medians of ≥ 5 timed passes after a
+warm-up (each pass times its forward and its forward + backward), each row in a fresh
+process so that its peak RSS is its own. `--device cuda` compares `torch` and `gsplat`
+on a GPU. Prints a table and writes JSON {"rows": [...]}.
 """
 
 from __future__ import annotations
@@ -58,20 +59,20 @@ def _row(args: tuple) -> dict:
     cam = Camera(0.8 * width, 0.8 * width, width / 2, height / 2, width, height)
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
 
-    def step(backward: bool) -> float:
+    def step() -> tuple[float, float, int]:
+        """One training-like pass: forward (autograd on), then backward; both timed."""
         sync()
         t0 = time.perf_counter()
         out = rasterize(g, cam, backend=backend)
-        if backward:
-            (out.color.sum() + out.depth.sum()).backward()
         sync()
-        step.pairs = out.n_pairs
-        return time.perf_counter() - t0
+        t1 = time.perf_counter()
+        (out.color.sum() + out.depth.sum()).backward()
+        sync()
+        return t1 - t0, time.perf_counter() - t0, out.n_pairs
 
-    step(True)  # warm-up
-    fwd = [step(False) for _ in range(repeats)]
-    fb = [step(True) for _ in range(repeats)]
-    pairs = step.pairs
+    step()  # warm-up
+    runs = [step() for _ in range(repeats)]
+    fwd, fb, pairs = [r[0] for r in runs], [r[1] for r in runs], runs[-1][2]
     if backend == "gsplat":  # gsplat does not report pairs; count them with the torch backend
         with torch.no_grad():
             pairs = rasterize(g.detach(), cam, backend="torch").n_pairs
