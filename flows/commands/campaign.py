@@ -41,6 +41,13 @@ def store_root(store: Optional[str]) -> str:
     return str(Path(base) / "oscd" / "campaign")
 
 
+def campaign_root(store: Optional[str]) -> str:
+    """The campaign root, with Prefect's environment prepared for it (before Prefect loads)."""
+    root = store_root(store)
+    prefect_env(root)
+    return root
+
+
 def _is_local(root: str) -> bool:
     return "://" not in root
 
@@ -134,7 +141,7 @@ def site_create(
     from storage.schema import check_name
     from tasks.steps import check_image_folder
 
-    root = store_root(store)
+    root = campaign_root(store)
     check_name("site", name)
     check_image_folder(images, "reference images", min_images=3)
     if colmap is not None and not colmap.is_dir():
@@ -160,7 +167,7 @@ def site_list(store: Optional[str] = STORE_OPT, as_json: bool = typer.Option(Fal
     """List the sites of the campaign."""
     from storage import CampaignStore
 
-    campaign = CampaignStore(store_root(store))
+    campaign = CampaignStore(campaign_root(store))
     infos = [campaign.site(s).info() for s in campaign.list_sites()]
     if as_json:
         _echo_json([i.model_dump(mode="json", exclude={"cameras"}) for i in infos])
@@ -198,7 +205,7 @@ def round_run(
     """Run the next inspection round of a site: online detection → post-refinement → commit + tag."""
     from tasks.steps import check_image_folder, next_round, reference_snapshot, site_camera
 
-    root = store_root(store)
+    root = campaign_root(store)
     s = _open_site(root, site)
     k = next_round(s)
     reference_snapshot(s, k)
@@ -228,7 +235,7 @@ def round_run(
 def round_show(site: str = typer.Argument(...), round: int = typer.Argument(..., help="round number"),
                as_json: bool = typer.Option(False, "--json"), store: Optional[str] = STORE_OPT) -> None:
     """Show one round: frames, localisation, changed-pixel fractions, metrics, timings."""
-    s = _open_site(store_root(store), site)
+    s = _open_site(campaign_root(store), site)
     summary = s.round_summary(round)
     if as_json:
         _echo_json(summary.model_dump(mode="json"))
@@ -274,7 +281,7 @@ def print_history_table(rows: list[dict], echo=typer.echo) -> None:
 def history(site: str = typer.Argument(..., help="site id"), as_json: bool = typer.Option(False, "--json"),
             store: Optional[str] = STORE_OPT) -> None:
     """The change history of a site: its rounds (with metrics) and its commits."""
-    s = _open_site(store_root(store), site)
+    s = _open_site(campaign_root(store), site)
     rows = history_rows(s)
     commits = s.history()
     if as_json:
@@ -293,7 +300,7 @@ def retry(flow_run_id: str = typer.Argument(..., help="id of a failed reference-
     """Re-run a failed flow run with its parameters; finished stages come from the cache."""
     import uuid
 
-    root = store_root(store)
+    root = campaign_root(store)
     try:
         run_uuid = uuid.UUID(flow_run_id)
     except ValueError:
@@ -324,7 +331,7 @@ def retry(flow_run_id: str = typer.Argument(..., help="id of a failed reference-
 def export(site: str = typer.Argument(...), round: Optional[int] = typer.Option(None, "--round", help="scene after round N"),
            ply: Path = typer.Option(..., "--ply", help="output .ply"), store: Optional[str] = STORE_OPT) -> None:
     """Export the site's splat (now, or as it was after round N) as a 3DGS PLY file."""
-    s = _open_site(store_root(store), site)
+    s = _open_site(campaign_root(store), site)
     g = s.reference_splat(round=round)
     ply.parent.mkdir(parents=True, exist_ok=True)
     g.save_ply(ply)
@@ -357,7 +364,7 @@ def serve(
     store: Optional[str] = STORE_OPT,
 ) -> None:
     """Serve inspection-round deployments with a cron schedule per site (Prefect `serve`)."""
-    root = store_root(store)
+    root = campaign_root(store)
     items: list[dict] = []
     if schedules is not None:
         try:
@@ -391,7 +398,7 @@ def report(site: str = typer.Argument(...), round: Optional[int] = typer.Option(
     """Write a static HTML report per round (frames, renders, cues, masks, GT, history plot)."""
     from flows.report import write_report
 
-    s = _open_site(store_root(store), site)
+    s = _open_site(campaign_root(store), site)
     pages = write_report(s, out, rounds=None if round is None else [round])
     for p in pages:
         typer.echo(str(p))
