@@ -244,3 +244,70 @@ def test_unreadable_and_unlocalised_frames_are_reported_not_fatal(wall_state):
     assert res[0].mask is None and res[1].mask is None and res[2].mask.shape == (H, W)
     assert set(res[2].timings_ms) >= {"render", "cues", "fusion", "mask"}
     assert set(det.refine(5)) == {"known"}
+
+
+# ---------------------------------------------------------------------------------------
+# end to end on a tiny synthetic site: trained reference, localised frames
+# ---------------------------------------------------------------------------------------
+@pytest.fixture(scope="session")
+def tiny_sites(tmp_path_factory):
+    """The `tiny` site and a round of the same site with only distractors (light moved,
+    exposure/white balance/gamma, noise); the reference (3DGS trained on the GT
+    reference poses + pose index) is built once, in a tmp dir, and serves both."""
+    from oscd_core.change import SceneLayout, build_reference
+    from oscd_core.pose import PoseConfig
+    from oscd_core.recon.train import TrainConfig
+    from oscd_core.synthetic import cached_site, get_preset
+
+    site = cached_site("tiny", 0)
+    base = get_preset("tiny")
+    dcfg = base.model_copy(update={"name": "tiny_indoor_ff_distractors_only",
+                                   "changes": base.changes.model_copy(update={"n_changes": (0, 0)})})
+    dis = cached_site(dcfg, 0)
+    ref_a = (site / "reference_scene" / "images" / "ref_0000.png").read_bytes()
+    assert ref_a == (dis / "reference_scene" / "images" / "ref_0000.png").read_bytes()  # same reference capture
+    tc = TrainConfig.preset("test", iterations=300, max_side=160, holdout_every=0)
+    ref, index = build_reference(SceneLayout.from_dir(site), tmp_path_factory.mktemp("tiny_reference"), "cpu",
+                                 train_config=tc, pose_config=PoseConfig.preset("cpu"), init_scale=0.5)
+    return site, dis, ref, index
+
+
+def _run_round(site, ref, index, cfg):
+    from oscd_core.change import SceneLayout, load_gt_masks
+    from oscd_core.change.scene import inference_camera
+
+    lay = SceneLayout.from_dir(site)
+    det = OnlineDetector(ref, index, cfg)
+    frames = frames_from_folder(lay.inference_images, inference_camera(lay, ref.cameras))
+    res = list(detect_online(ref, index, frames, cfg, detector=det, progress=False))
+    return det, res, load_gt_masks(lay.gt_masks)
+
+
+@pytest.mark.slow
+def test_end_to_end_tiny_site_beats_pairwise(tiny_sites):
+    from oscd_core.change.baselines import pairwise_masks
+    from oscd_core.metrics import evaluate_masks
+
+    site, _, ref, index = tiny_sites
+    cfg = ChangeConfig.preset("cpu").model_copy(update={"keep_cues": True})
+    det, res, gt = _run_round(site, ref, index, cfg)
+    assert sum(r.ok for r in res) >= len(res) - 1, [r.reason for r in res]
+    assert all(r.ok == (r.mask is not None) for r in res)
+    online = evaluate_masks({r.name: r.mask for r in res}, gt)
+    pairwise = evaluate_masks(pairwise_masks(det.cues, cfg.baselines), gt)
+    refined = evaluate_masks(det.refine(800), gt)
+    assert online["f1"] > pairwise["f1"], (online["f1"], pairwise["f1"])
+    assert refined["f1"] > pairwise["f1"], (refined["f1"], pairwise["f1"])
+    pytest.tiny_changed_fraction = float(np.mean([m.mean() for m in det.masks().values()]))
+
+
+@pytest.mark.slow
+def test_distractor_only_round_gives_near_empty_masks(tiny_sites):
+    site, dis, ref, index = tiny_sites
+    det, res, gt = _run_round(dis, ref, index, ChangeConfig.preset("cpu"))
+    assert not any(m.any() for m in gt.values())
+    ok = [r for r in res if r.ok]
+    assert len(ok) >= len(res) - 1
+    online = float(np.mean([r.mask.mean() for r in ok]))
+    refined = float(np.mean([m.mean() for m in det.refine(800).values()]))
+    assert online < 0.02 and refined < 0.02, (online, refined)

@@ -11,7 +11,6 @@ per-module breakdown, the sparse-vs-autograd fusion speedup and the n_iter sweep
 
 from __future__ import annotations
 
-import copy
 import json
 import logging
 import time
@@ -56,9 +55,21 @@ def _config(preset: str, iters: int | None, feature: str | None, keep_cues: bool
     return cfg
 
 
+def train_config(preset: str, iterations: int | None = None):
+    """The 3DGS training settings of the reference: a named preset, optionally with a
+    shorter schedule (densification over the first 3/4, every 50 iterations)."""
+    from oscd_core.recon.train import TrainConfig
+
+    if iterations is None:
+        return preset
+    return TrainConfig.preset(preset, iterations=iterations, densify_from=min(100, iterations // 4),
+                              densify_until=iterations * 3 // 4, densify_every=50)
+
+
 def run_detect(scene: Path, out: Path, preset: str = "cpu", iters: int | None = None, feature: str | None = None,
                colmap: Path | None = None, reference_ply: Path | None = None, train_preset: str | None = None,
-               gt_poses: bool = False, refine_steps: int | None = None) -> dict:
+               gt_poses: bool = False, refine_steps: int | None = None, train_iters: int | None = None,
+               init_scale: float | None = None) -> dict:
     """The body of `oscd detect` (a plain function the flows can call)."""
     from oscd_core.change import OnlineDetector, SceneLayout, build_reference, detect_online, frames_from_folder
     from oscd_core.change.scene import inference_camera, load_gt_masks
@@ -67,7 +78,8 @@ def run_detect(scene: Path, out: Path, preset: str = "cpu", iters: int | None = 
     out.mkdir(parents=True, exist_ok=True)
     cfg = _config(preset, iters, feature)
     t0 = time.perf_counter()
-    ref, index = build_reference(layout, out / "cache", preset, reference_ply, train_preset or preset, cfg.pose)
+    ref, index = build_reference(layout, out / "cache", preset, reference_ply,
+                                 train_config(train_preset or preset, train_iters), cfg.pose, init_scale=init_scale)
     setup_s = time.perf_counter() - t0
     intr = inference_camera(layout, ref.cameras)
     det = OnlineDetector(ref, index, cfg)
@@ -123,7 +135,7 @@ def _time_fusion(state, n_steps: int) -> tuple[float, float, float]:
     idx = [int(rng.integers(0, len(state.views))) for _ in range(n_steps)]
     res = {}
     for path in ("sparse", "autograd"):
-        st = copy.deepcopy(state)
+        st = state.fork()
         st.reset()
         t0 = time.perf_counter()
         losses = [fusion.fusion_step(st, i, path) for i in idx]
@@ -133,7 +145,8 @@ def _time_fusion(state, n_steps: int) -> tuple[float, float, float]:
 
 
 def bench_scene(scene: Path, cache: Path, preset: str, train_preset: str, refine_steps: int, offline_steps: int,
-                speed_steps: int, feature: str | None) -> dict:
+                speed_steps: int, feature: str | None, train_iters: int | None = None,
+                init_scale: float | None = None) -> dict:
     from oscd_core.change import OnlineDetector, SceneLayout, baselines, build_reference, frames_from_folder
     from oscd_core.change.fusion import optimise
     from oscd_core.change.online import MODULES, replay_online
@@ -144,7 +157,8 @@ def bench_scene(scene: Path, cache: Path, preset: str, train_preset: str, refine
     layout = SceneLayout.from_dir(scene, use_gt_poses=True)
     cfg = _config(preset, 16, feature, keep_cues=True)
     t0 = time.perf_counter()
-    ref, index = build_reference(layout, cache / scene.name, preset, None, train_preset, cfg.pose)
+    ref, index = build_reference(layout, cache / scene.name, preset, None, train_config(train_preset, train_iters),
+                                 cfg.pose, init_scale=init_scale)
     setup_s = time.perf_counter() - t0
     gt = load_gt_masks(layout.gt_masks)
     intr = inference_camera(layout, ref.cameras)
@@ -160,7 +174,7 @@ def bench_scene(scene: Path, cache: Path, preset: str, train_preset: str, refine
            "n_gaussians": len(ref.gaussians), "reference": ref.info, "fps": len(results) / wall,
            "breakdown_ms": timing_summary([r.timings_ms for r in ok], MODULES)}
     out["online"] = _scores(online, gt)
-    state0 = copy.deepcopy(det.state)
+    state0 = det.state.fork()
     t0 = time.perf_counter()
     out["refined"] = _scores(det.refine(refine_steps), gt)
     out["refine_s"] = time.perf_counter() - t0
@@ -242,9 +256,12 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         gt_poses: bool = typer.Option(False, "--gt-poses", help="use reference_scene/sparse_gt as the reference model"),
         refine_steps: Optional[int] = typer.Option(None, "--refine-steps", help="post-refinement steps (default 3000)"),
         train_preset: Optional[str] = typer.Option(None, "--train-preset", help="3DGS training preset (default: --preset)"),
+        train_iters: Optional[int] = typer.Option(None, "--train-iters", help="shorter 3DGS schedule (iterations)"),
+        init_scale: Optional[float] = typer.Option(None, "--init-scale", help="initial Gaussian size factor (e.g. 0.5)"),
     ) -> None:
         """Online change detection on one scene; writes masks, poses, timings (and an evaluation)."""
-        s = run_detect(scene, out, preset, iters, feature, colmap, reference_ply, train_preset, gt_poses, refine_steps)
+        s = run_detect(scene, out, preset, iters, feature, colmap, reference_ply, train_preset, gt_poses, refine_steps,
+                       train_iters, init_scale)
         t = s["timings"]
         typer.echo(f"{t['localised']}/{t['frames']} frames localised, {t['fps']:.2f} fps online; masks in {out}")
         for k, v in s.get("evaluation", {}).items():
@@ -263,6 +280,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         offline_steps: int = typer.Option(3000, "--offline-steps"),
         speed_steps: int = typer.Option(8, "--speed-steps", help="fusion steps timed on both paths"),
         feature: Optional[str] = typer.Option(None, "--feature"),
+        train_iters: Optional[int] = typer.Option(None, "--train-iters", help="shorter 3DGS schedule (iterations)"),
+        init_scale: Optional[float] = typer.Option(None, "--init-scale", help="initial Gaussian size factor"),
     ) -> None:
         """Online / refined / offline / baselines on the dev suite: table + JSON."""
         if scene:
@@ -279,12 +298,13 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         for sc in scenes:
             typer.echo(f"scene {sc.name} ...", err=True)
             rows.append(bench_scene(sc, cache, preset, train_preset or preset, refine_steps, offline_steps,
-                                    speed_steps, feature))
+                                    speed_steps, feature, train_iters, init_scale))
             mean = _mean(rows)
             json_path.parent.mkdir(parents=True, exist_ok=True)
             json_path.write_text(json.dumps({"scenes": {r["scene"]: r for r in rows}, "mean": mean,
                                              **{k: mean[k] for k in ("fps", "breakdown_ms", "fusion_speedup", "sweep")},
                                              "settings": {"preset": preset, "train_preset": train_preset or preset,
                                                           "refine_steps": refine_steps, "offline_steps": offline_steps,
+                                                          "train_iters": train_iters, "init_scale": init_scale,
                                                           "n_scenes": len(rows)}}, indent=1, default=float))
         print_table(rows, _mean(rows))

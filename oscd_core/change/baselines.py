@@ -52,6 +52,7 @@ def mv3dcd_masks(geometry: Gaussians, views: list[ChangeView], cues: dict[str, C
     b = cfg.baselines
     fc = cfg.fusion.model_copy(update={"lr": b.mv3dcd_lr})
     st = ChangeState.create(geometry, fc)
+    st.views = list(views)
     targets = [torch.from_numpy(mv3dcd_binary(cues[v.name], b).reshape(-1).astype(np.float32)) for v in views]
     rng = np.random.default_rng(seed)
     for _ in tqdm(range(b.mv3dcd_steps if views else 0), desc="mv3dcd fit", leave=False, disable=None):

@@ -156,6 +156,13 @@ class ChangeState:
     def masks(self) -> dict[str, np.ndarray]:
         return {v.name: self.mask(i) for i, v in enumerate(self.views)}
 
+    def fork(self) -> "ChangeState":
+        """An independent copy of the optimisation state that shares the (read-only) views."""
+        import copy
+
+        return ChangeState(self.geometry, self.config.model_copy(), self.d.clone(), self.exp_avg.clone(),
+                           self.exp_avg_sq.clone(), self.step, list(self.views), copy.deepcopy(self.rng))
+
     def reset(self) -> None:
         """Forget the optimisation (d and Adam moments to zero); keep the views."""
         for t in (self.d, self.exp_avg, self.exp_avg_sq):

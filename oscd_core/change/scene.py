@@ -127,11 +127,13 @@ def _load_images(paths: list[Path]) -> list[np.ndarray]:
 
 
 def build_reference(layout: SceneLayout, cache_dir: str | Path, preset: str = "cpu", reference_ply: str | Path | None = None,
-                    train_config=None, pose_config=None, rebuild: bool = False):
+                    train_config=None, pose_config=None, rebuild: bool = False, init_scale: float | None = None):
     """Reference 3DGS + pose index of a scene, cached in `cache_dir`.
 
     Model: `layout.reference_model` or SfM (run_sfm); 3DGS: `reference_ply` or
-    `train_reference`; pose index: `build_pose_index` with the model's poses.
+    `train_reference` (initial Gaussian sizes × `init_scale` when given: smaller
+    initial splats make CPU training much cheaper); pose index: `build_pose_index`
+    with the model's poses.
     Returns (ReferenceScene, PoseIndex)."""
     from ..pose import PoseConfig, PoseIndex, build_pose_index
 
@@ -172,7 +174,15 @@ def build_reference(layout: SceneLayout, cache_dir: str | Path, preset: str = "c
         if len(model.points) == 0:
             raise InputError(f"{layout.root}: the COLMAP model has no 3D points to initialise 3DGS from")
         t0 = time.perf_counter()
-        res = train_reference(_load_images(paths), cams, model.points, model.colors, train_config or preset)
+        tcfg = train_config or preset
+        init = None
+        if init_scale is not None:
+            from ..recon.train import TrainConfig
+
+            tc = TrainConfig.preset(tcfg) if isinstance(tcfg, str) else tcfg
+            init = Gaussians.from_points(model.points, model.colors, sh_degree=tc.sh_degree,
+                                         init_opacity=tc.init_opacity, scale_factor=init_scale)
+        res = train_reference(_load_images(paths), cams, model.points, model.colors, tcfg, init=init)
         gaussians = res.gaussians
         gaussians.save_ply(ply)
         info.update({"train_s": time.perf_counter() - t0, "psnr_train": getattr(res, "psnr_train", None),
