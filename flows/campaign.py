@@ -106,9 +106,9 @@ def reference_survey(site: str, images: str, store: str, colmap: str | None = No
         with gpu_stage():
             trained = tasks.train_reference.submit(cams, config.train)
         index = tasks.build_pose_index.submit(cams, config.pose)
-        snapshot = tasks.commit_reference(s, trained, index, cams, run_id, steps.config_hash(config),
-                                          {"cameras_s": cams.seconds})
-        result = trained.result()
+        result, pose_index = trained.result(), index.result()   # raise a failed stage's error here
+        snapshot = tasks.commit_reference(s, result, pose_index, cams, run_id, steps.config_hash(config),
+                                          {"cameras_s": cams.seconds, "train_s": result.seconds})
     return {"site": site, "snapshot_id": snapshot, "gaussians": len(result.gaussians),
             "psnr_train": result.psnr_train, "psnr_heldout": result.psnr_heldout, "images": len(cams.cameras)}
 
@@ -130,7 +130,7 @@ def inspection_round(site: str, source: str, store: str, round: int | None = Non
         with gpu_stage():
             outcome = tasks.detect_online.submit(s, k, snapshot, src, config, run_id).result()
         with gpu_stage():
-            refined = tasks.refine.submit(s, snapshot, outcome, config)
+            refined = tasks.refine.submit(s, snapshot, outcome, config).result()
         metrics = tasks.commit_round(s, k, outcome, refined, src, run_id, steps.config_hash(config),
                                      {"online_s": outcome.seconds})
     return {"site": site, "round": k, "frames": outcome.frames, "localised": outcome.localised,

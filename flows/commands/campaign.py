@@ -195,7 +195,7 @@ def round_run(
                                                        "--count frames or --timeout s without a new frame"),
     stop_marker: str = typer.Option("DONE", "--stop-marker", help="file whose appearance ends a watched round"),
     count: Optional[int] = typer.Option(None, "--count", min=1, help="stop after this many frames"),
-    timeout: Optional[float] = typer.Option(None, "--timeout", help="--watch: stop after this many s without a frame"),
+    timeout: Optional[float] = typer.Option(None, "--timeout", help="--watch: stop after this many s without a new frame (default 60)"),
     gt: Optional[Path] = typer.Option(None, "--gt", help="ground-truth masks (default: ../../gt_mask when present)"),
     change: str = typer.Option("cpu", "--change", help="change-detection preset (cpu, gpu)"),
     refine_steps: Optional[int] = typer.Option(None, "--refine-steps", help="post-refinement steps"),
