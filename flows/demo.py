@@ -23,13 +23,17 @@ SITE_ID = "demo-site"
 
 DEMO_PRESETS: dict[str, dict[str, Any]] = {
     # the default: the synthetic `tiny` room (160×120, 12 + 6 views per round), a short CPU
-    # 3DGS schedule, the CPU change detector; ≈ 10 min on 2 cores
+    # 3DGS schedule, the CPU change detector; 3–5 min on 2 cores (≤ 10 min on a loaded machine)
     "demo": {"synth": "tiny", "capture": {},
-             "train": {"preset": "test", "iterations": 400},
+             # every training setting pinned here (the unit-test preset of recon may change)
+             "train": {"preset": "test", "iterations": 400, "max_side": 96, "sh_degree": 0,
+                       "densify_from": 100, "densify_until": 300, "densify_every": 50,
+                       "max_gaussians": 20000},
              "change": {"preset": "cpu", "pose": {"min_inliers": 20}}, "refine_steps": 300},
     # the smallest: for tests of the demo command itself
     "tiny": {"synth": "tiny", "capture": {},
-             "train": {"preset": "test", "iterations": 150, "max_side": 96},
+             "train": {"preset": "test", "iterations": 150, "max_side": 96, "densify_from": 50,
+                       "densify_until": 120, "densify_every": 50, "max_gaussians": 5000},
              "change": {"preset": "cpu", "pose": {"min_inliers": 15}}, "refine_steps": 50},
 }
 

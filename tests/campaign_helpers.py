@@ -28,7 +28,8 @@ os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
 
 SITE = "tiny-site"
 # small but real settings: the `test` 3DGS schedule, the CPU change detector
-TRAIN = {"preset": "test", "iterations": 150, "max_side": 96}
+TRAIN = {"preset": "test", "iterations": 150, "max_side": 96, "densify_from": 50, "densify_until": 120,
+         "densify_every": 50, "max_gaussians": 5000}
 CHANGE = {"preset": "cpu", "pose": {"min_inliers": 15}}
 REFINE_STEPS = 50
 
