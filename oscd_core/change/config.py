@@ -44,7 +44,8 @@ class FusionConfig(BaseModel):
     regulariser: bool = Field(True, description="the log(1 + mean(M)^2) term of L_SSF (False: paper's ablation)")
     n_iter: int = Field(16, description="Adam steps per incoming frame (paper: 16; speed/accuracy knob)")
     current_frame_prob: float = Field(1 / 3, description="probability that a step uses the current frame")
-    lr: float = Field(0.0025, description="Adam learning rate of d (3DGS colour DC lr)")
+    lr: float = Field(0.01, description="Adam learning rate of d; not fixed by the paper: chosen by an lr sweep "
+                      "(0.0025, 0.005, 0.01, 0.02, 0.05) on dev scene bench_indoor_ff_s11 and the tiny site")
     beta1: float = 0.9
     beta2: float = 0.999
     adam_eps: float = Field(1e-15, description="Adam epsilon (3DGS)")
