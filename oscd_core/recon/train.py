@@ -79,9 +79,9 @@ TRAIN_PRESETS: dict[str, dict] = {
             "densify_from": 200, "densify_until": 1000, "densify_every": 100,
             "opacity_reset_every": 100_000, "max_gaussians": 60_000, "lr_means_init": 4e-4},
     # unit tests: tiny images, a few hundred iterations
-    "test": {"iterations": 400, "max_side": 96, "sh_degree": 0, "densify_from": 100,
-             "densify_until": 300, "densify_every": 50, "opacity_reset_every": 100_000,
-             "max_gaussians": 20_000, "lr_means_init": 4e-4},
+    "test": {"iterations": 1000, "max_side": 96, "sh_degree": 0, "densify_from": 300,
+             "densify_until": 700, "densify_every": 100, "opacity_reset_every": 100_000,
+             "max_gaussians": 1200, "lr_means_init": 4e-4},
 }
 
 
