@@ -210,9 +210,10 @@ def _mean(scenes: list[dict]) -> dict:
         vals = [v for v in vals if v is not None]
         return float(np.mean(vals)) if vals else None
 
-    keys = {"online": lambda s: s["online"], "refined": lambda s: s["refined"], "offline": lambda s: s["offline"]}
-    keys.update({f"baselines.{b}": (lambda b: lambda s: s["baselines"][b])(b) for b in ("mv3dcd", "pairwise", "nearest")})
-    out = {k: {"miou": m(lambda s, g=g: g(s)["miou"]), "f1": m(lambda s, g=g: g(s)["f1"])} for k, g in keys.items()}
+    out = {k: {"miou": m(lambda s, k=k: s[k]["miou"]), "f1": m(lambda s, k=k: s[k]["f1"])}
+           for k in ("online", "refined", "offline")}
+    out["baselines"] = {b: {"miou": m(lambda s, b=b: s["baselines"][b]["miou"]),
+                            "f1": m(lambda s, b=b: s["baselines"][b]["f1"])} for b in ("mv3dcd", "pairwise", "nearest")}
     out["fps"] = m(lambda s: s["fps"])
     out["fusion_speedup"] = m(lambda s: s.get("fusion_speedup"))
     mods = scenes[0]["breakdown_ms"].keys() if scenes else []
@@ -235,7 +236,7 @@ def print_table(scenes: list[dict], mean: dict) -> None:
     for s in scenes:
         typer.echo(f"{s['scene']:<24}" + "".join(f"{get(s, c)['miou']:>8.3f}{get(s, c)['f1']:>8.3f}" for c in cols)
                    + f"{s['fps']:>7.2f}")
-    typer.echo(f"{'mean':<24}" + "".join(f"{mean[c]['miou']:>8.3f}{mean[c]['f1']:>8.3f}" for c in cols)
+    typer.echo(f"{'mean':<24}" + "".join(f"{get(mean, c)['miou']:>8.3f}{get(mean, c)['f1']:>8.3f}" for c in cols)
                + f"{mean['fps']:>7.2f}")
     typer.echo("breakdown (ms/frame): " + ", ".join(f"{k} {v:.1f}" for k, v in mean["breakdown_ms"].items()))
     if mean.get("fusion_speedup"):
@@ -282,6 +283,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         feature: Optional[str] = typer.Option(None, "--feature"),
         train_iters: Optional[int] = typer.Option(None, "--train-iters", help="shorter 3DGS schedule (iterations)"),
         init_scale: Optional[float] = typer.Option(None, "--init-scale", help="initial Gaussian size factor"),
+        resume: bool = typer.Option(False, "--resume", help="keep the scenes already in --json, run the others"),
     ) -> None:
         """Online / refined / offline / baselines on the dev suite: table + JSON."""
         if scene:
@@ -295,16 +297,27 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         if limit:
             scenes = scenes[:limit]
         rows = []
+        if resume and json_path.is_file():
+            done = json.loads(json_path.read_text()).get("scenes", {})
+            rows = [done[sc.name] for sc in scenes if sc.name in done]
+            scenes = [sc for sc in scenes if sc.name not in done]
         for sc in scenes:
             typer.echo(f"scene {sc.name} ...", err=True)
             rows.append(bench_scene(sc, cache, preset, train_preset or preset, refine_steps, offline_steps,
                                     speed_steps, feature, train_iters, init_scale))
-            mean = _mean(rows)
-            json_path.parent.mkdir(parents=True, exist_ok=True)
-            json_path.write_text(json.dumps({"scenes": {r["scene"]: r for r in rows}, "mean": mean,
-                                             **{k: mean[k] for k in ("fps", "breakdown_ms", "fusion_speedup", "sweep")},
-                                             "settings": {"preset": preset, "train_preset": train_preset or preset,
-                                                          "refine_steps": refine_steps, "offline_steps": offline_steps,
-                                                          "train_iters": train_iters, "init_scale": init_scale,
-                                                          "n_scenes": len(rows)}}, indent=1, default=float))
+            _write_bench(json_path, rows, preset, train_preset, refine_steps, offline_steps, train_iters, init_scale)
+        if not scenes:
+            _write_bench(json_path, rows, preset, train_preset, refine_steps, offline_steps, train_iters, init_scale)
         print_table(rows, _mean(rows))
+
+
+def _write_bench(json_path: Path, rows: list[dict], preset, train_preset, refine_steps, offline_steps, train_iters,
+                 init_scale) -> None:
+    mean = _mean(rows)
+    settings = {"preset": preset, "train_preset": train_preset or preset, "refine_steps": refine_steps,
+                "offline_steps": offline_steps, "train_iters": train_iters, "init_scale": init_scale,
+                "n_scenes": len(rows)}
+    doc = {"scenes": {r["scene"]: r for r in rows}, "mean": mean,
+           **{k: mean[k] for k in ("fps", "breakdown_ms", "fusion_speedup", "sweep")}, "settings": settings}
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(doc, indent=1, default=float))
