@@ -42,7 +42,7 @@ def bench_scene(n: int, seed: int = 0):
 
 
 def _row(args: tuple) -> dict:
-    backend, width, height, n, repeats, device, allocator = args
+    backend, width, height, n, repeats, device, allocator, threads = args
     import resource
 
     import torch
@@ -52,6 +52,8 @@ def _row(args: tuple) -> dict:
 
     if allocator == "tuned":
         tune_allocator()
+    if threads:
+        torch.set_num_threads(threads)
     torch.manual_seed(0)
     g = bench_scene(n).to(device)
     for t in (g.means, g.log_scales, g.quats, g.opacity_logits, g.sh):
@@ -82,12 +84,12 @@ def _row(args: tuple) -> dict:
     return {"backend": backend, "width": width, "height": height, "n_gaussians": n, "pairs": int(pairs),
             "forward_ms": round(statistics.median(fwd) * 1e3, 1), "forward_backward_ms": round(fb_ms, 1),
             "ns_per_pair": round(fb_ms * 1e6 / max(pairs, 1), 1), "peak_rss_mb": round(peak, 1),
-            "device": device, "allocator": allocator, "repeats": repeats}
+            "device": device, "allocator": allocator, "repeats": repeats, "threads": torch.get_num_threads()}
 
 
-def run_rows(backends, sizes, counts, repeats, device, allocator) -> list[dict]:
+def run_rows(backends, sizes, counts, repeats, device, allocator, threads=0) -> list[dict]:
     ctx = mp.get_context("spawn")
-    jobs = [(b, w, h, n, repeats, device, allocator) for n in counts for (w, h) in sizes for b in backends]
+    jobs = [(b, w, h, n, repeats, device, allocator, threads) for n in counts for (w, h) in sizes for b in backends]
     rows = []
     from tqdm.auto import tqdm
 
@@ -129,6 +131,7 @@ def bench_raster(
     counts: str = typer.Option(",".join(map(str, COUNTS)), help="comma-separated Gaussian counts"),
     sizes: str = typer.Option(",".join(f"{w}x{h}" for w, h in SIZES), help="comma-separated WxH"),
     allocator: str = typer.Option("tuned", help="tuned (mallopt, what the CLI uses), glibc (defaults) or both"),
+    threads: int = typer.Option(0, help="torch CPU threads per row (0: torch's default)"),
 ) -> None:
     """Rasteriser speed: packed pairs vs 16×16 tiles (CPU) or vs gsplat (CUDA)."""
     from oscd_core.errors import InputError
@@ -149,7 +152,7 @@ def bench_raster(
     allocs = ["glibc", "tuned"] if allocator == "both" else [allocator]
     rows = []
     for alloc in allocs:
-        rows += run_rows(backends, size_list, n_list, repeats, device, alloc)
+        rows += run_rows(backends, size_list, n_list, repeats, device, alloc, threads)
     print_table(rows)
     result = {"rows": rows, "speedups": speedups(rows, backends[1], "torch") if device == "cpu"
               else speedups(rows, "torch", "gsplat"), "cpu_count": os.cpu_count()}
