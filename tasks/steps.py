@@ -206,6 +206,14 @@ class SurveyCameras:
     def names(self) -> list[str]:
         return sorted(self.cameras)
 
+    # `seconds` is left out of the pickled state: downstream stages are cached on this
+    # object's hash, which must not change with how long SfM took.
+    def __getstate__(self) -> dict:
+        return {k: v for k, v in self.__dict__.items() if k != "seconds"}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update({"seconds": 0.0, **state})
+
 
 def reconstruct_cameras(images_dir: str, colmap_dir: str | None, workdir: str, sfm_preset: str = "cpu") -> SurveyCameras:
     """Step 1: cameras of the reference images, from a given COLMAP model or by SfM."""

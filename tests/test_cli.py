@@ -186,6 +186,29 @@ def test_round_run_history_show_export(tmp_path, capsys):
     assert len(Gaussians.load_ply(ply)) == len(CampaignStore(root).site(ch.SITE).reference_splat(round=1))
 
 
+def test_site_create_runs_the_survey_and_reuses_cached_stages(tmp_path, capsys):
+    """`oscd site create` end to end; its 3DGS and pose index come from Prefect's cache
+    (the session's survey trained on the same images with the same settings)."""
+    from storage import CampaignStore
+    from tasks import steps
+
+    ch.surveyed_store(tmp_path / "other")           # make sure the session's survey ran
+    calls = []
+    real = steps.train_reference_scene
+    steps.train_reference_scene = lambda *a, **k: calls.append(1) or real(*a, **k)
+    try:
+        root = tmp_path / "campaign"
+        ref = ch.tiny_site() / "reference_scene"
+        code, out, err = oscd("site", "create", "s2", "--store", str(root), "--images", str(ref / "images"),
+                              "--colmap", str(ref / "sparse_gt"), "--train", json.dumps(ch.TRAIN), capsys=capsys)
+    finally:
+        steps.train_reference_scene = real
+    assert code == 0, err
+    assert "site s2: reference survey committed (12 images" in out
+    assert calls == []                                   # training came from the cache
+    assert CampaignStore(root).site("s2").completed_rounds() == [0]
+
+
 def test_serve_dry_run_builds_cron_deployments(tmp_path, capsys):
     root = ch.surveyed_store(tmp_path / "store")
     code, out, err = oscd("serve", "--site", ch.SITE, "--cron", "0 6 * * 1", "--images", str(tmp_path / "drop"),

@@ -117,6 +117,19 @@ def _echo_json(obj, path: Optional[Path] = None) -> None:
         typer.echo(text)
 
 
+def preset_arg(value: str, what: str):
+    """A preset name, or a JSON object {"preset": name, **overrides} (nested fields allowed)."""
+    if not value.lstrip().startswith("{"):
+        return value
+    try:
+        spec = json.loads(value)
+    except ValueError as exc:
+        raise InputError(f"--{what}: not a preset name nor valid JSON ({exc})") from None
+    if not isinstance(spec, dict):
+        raise InputError(f"--{what}: give a preset name or a JSON object")
+    return spec
+
+
 def _fmt(v, spec=".3f") -> str:
     return "-" if v is None else format(v, spec) if isinstance(v, float) else str(v)
 
@@ -130,7 +143,8 @@ def site_create(
     images: Path = typer.Option(..., "--images", help="folder of the reference survey's images"),
     colmap: Optional[Path] = typer.Option(None, "--colmap", help="COLMAP model of these images (skips SfM)"),
     title: Optional[str] = typer.Option(None, "--title", help="human-readable site name"),
-    train: str = typer.Option("cpu", "--train", help="3DGS training preset (cpu, gpu, paper, test)"),
+    train: str = typer.Option("cpu", "--train", help="3DGS training preset (cpu, gpu, paper, test) or JSON "
+                                                     "'{\"preset\": \"cpu\", \"iterations\": 3000}'"),
     pose: str = typer.Option("cpu", "--pose", help="pose-index preset (cpu, gpu)"),
     sfm: str = typer.Option("cpu", "--sfm", help="SfM preset (cpu, gpu)"),
     dask: Optional[str] = DASK_OPT,
@@ -157,7 +171,7 @@ def site_create(
     runner = flows.dask_task_runner(dask)
     survey = flows.reference_survey.with_options(task_runner=runner) if runner else flows.reference_survey
     out = survey(name, str(images.resolve()), root, colmap=str(colmap.resolve()) if colmap else None,
-                                 name=title, sfm=sfm, train=train, pose=pose)
+                                 name=title, sfm=sfm, train=preset_arg(train, "train"), pose=pose)
     typer.echo(f"site {name}: reference survey committed ({out['images']} images, {out['gaussians']} Gaussians, "
                f"PSNR {out['psnr_train']:.2f} dB) in {root}")
 
@@ -197,7 +211,7 @@ def round_run(
     count: Optional[int] = typer.Option(None, "--count", min=1, help="stop after this many frames"),
     timeout: Optional[float] = typer.Option(None, "--timeout", help="--watch: stop after this many s without a new frame (default 60)"),
     gt: Optional[Path] = typer.Option(None, "--gt", help="ground-truth masks (default: ../../gt_mask when present)"),
-    change: str = typer.Option("cpu", "--change", help="change-detection preset (cpu, gpu)"),
+    change: str = typer.Option("cpu", "--change", help="change-detection preset (cpu, gpu) or JSON with overrides"),
     refine_steps: Optional[int] = typer.Option(None, "--refine-steps", help="post-refinement steps"),
     dask: Optional[str] = DASK_OPT,
     store: Optional[str] = STORE_OPT,
@@ -225,7 +239,7 @@ def round_run(
     run = flows.inspection_round.with_options(task_runner=runner) if runner else flows.inspection_round
     out = run(site, str(images.resolve()), root, watch=watch, stop_marker=stop_marker,
                                  count=count, timeout=timeout, gt=str(gt.resolve()) if gt else None,
-                                 change=change, refine_steps=refine_steps)
+                                 change=preset_arg(change, "change"), refine_steps=refine_steps)
     score = f", F1 {out['f1']:.3f}, mIoU {out['miou']:.3f}" if "f1" in out else ""
     typer.echo(f"site {site}: round {out['round']} committed ({out['frames']} frames, "
                f"{out['localised']} localised{score}), tag round-{out['round']:03d}")
