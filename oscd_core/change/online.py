@@ -40,7 +40,9 @@ MODULES = ("descriptors", "retrieval", "pose", "render", "cues", "fusion", "mask
 @dataclass
 class FrameResult:
     """The outcome of one frame. `camera` has the estimated pose when status is 'ok';
-    `mask` is H×W bool (None when the frame got no mask); `cues` only on request."""
+    `mask` is H×W bool (None when the frame got no mask); `cues` only on request.
+    timings_ms: descriptors/retrieval/pose (localisation), render (one forward pass of
+    R_ref: RGB + the sparse W_view), cues, fusion (the n_iter Adam steps), mask."""
 
     name: str
     status: Literal["ok", "unlocalised", "unreadable"]
@@ -164,12 +166,15 @@ class OnlineDetector:
         if cfg.fusion.min_weight > 0:
             keep = bw.weight >= cfg.fusion.min_weight
             bw = BlendWeights(bw.pixel[keep], bw.gaussian[keep], bw.weight[keep], bw.height, bw.width, bw.n_gaussians)
+        view = ChangeView.from_weights(frame.name, cam, torch.zeros(0), bw)   # W_view, Wᵀ_view as CSR
+        view.matrices()
         t1 = time.perf_counter()
         # 3. cues
         cues = compute_cues(image, rendered, cfg.cues, self.features, keep_ssim=cfg.keep_cues)
+        view.cue = cues.combined.reshape(-1).float().contiguous()
         t2 = time.perf_counter()
         # 4. fusion
-        self.state.views.append(ChangeView.from_weights(frame.name, cam, cues.combined, bw))
+        self.state.views.append(view)
         fuse_frame(self.state, cfg.fusion.n_iter if n_iter is None else n_iter)
         t3 = time.perf_counter()
         # 5. mask

@@ -82,8 +82,9 @@ class ChangeView:
     def from_weights(cls, name: str, camera: Camera, cue: torch.Tensor, bw: BlendWeights) -> "ChangeView":
         P, N = bw.height * bw.width, bw.n_gaussians
         pix, g, w = bw.pixel.long().cpu(), bw.gaussian.long().cpu(), bw.weight.float().cpu()
-        order = torch.argsort(pix, stable=True)          # already sorted by pixel: cheap
-        pix, g, w = pix[order], g[order], w[order]
+        if len(pix) > 1 and bool((pix[1:] < pix[:-1]).any()):   # BlendWeights come sorted by pixel
+            order = torch.argsort(pix, stable=True)
+            pix, g, w = pix[order], g[order], w[order]
         crow = torch.zeros(P + 1, dtype=torch.int64)
         crow[1:] = torch.cumsum(torch.bincount(pix, minlength=P), 0)
         ot = torch.argsort(g, stable=True)
