@@ -315,3 +315,21 @@ def test_distractor_only_round_gives_near_empty_masks(tiny_sites):
     online = float(np.mean([r.mask.mean() for r in ok]))
     refined = float(np.mean([m.mean() for m in det.refine(800).values()]))
     assert online < 0.02 and refined < 0.02, (online, refined)
+
+
+def test_refine_is_a_fixed_number_of_extra_steps_and_offline_mode(wall_state):
+    from oscd_core.change import detect_offline
+
+    g, cams, _ = wall_state
+    cfg = ChangeConfig.preset("cpu").model_copy(update={"cues": CueConfig(feature="none")}).with_fusion(n_iter=3)
+    rng = np.random.default_rng(0)
+    frames = [Frame(rng.random((H, W, 3)).astype(np.float32), c, f"f{i}") for i, c in enumerate(cams)]
+    poses = {f.name: c for f, c in zip(frames, cams)}
+    det = OnlineDetector(g, None, cfg)
+    list(detect_online(g, None, frames, cfg, detector=det, poses=poses, progress=False))
+    assert det.state.step == 3 * len(frames)
+    masks = det.refine(7)
+    assert det.state.step == 3 * len(frames) + 7 and set(masks) == {"f0", "f1", "f2"}
+    res, off = detect_offline(g, None, frames, cfg.with_fusion(offline_steps=11), poses=poses)
+    assert [r.status for r in res] == ["ok"] * 3 and all(r.mask is None for r in res)
+    assert set(off) == {"f0", "f1", "f2"} and all(m.shape == (H, W) for m in off.values())
