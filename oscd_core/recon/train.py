@@ -55,6 +55,7 @@ class TrainConfig(BaseModel):
     prune_world_scale: float = Field(0.1, description="fraction of the extent")
     opacity_reset_every: int = 3000
     init_opacity: float = 0.1
+    init_scale: float = Field(1.0, description="initial size × mean distance to 3 neighbours (3DGS: 1)")
     max_gaussians: int = Field(3_000_000, description="densification stops adding beyond this")
     holdout_every: int = Field(8, description="every k-th image is held out for PSNR (0: train on all)")
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -77,7 +78,10 @@ TRAIN_PRESETS: dict[str, dict] = {
     # this project's 2-core CPU machines: small images, short schedule, no opacity reset
     "cpu": {"iterations": 1500, "max_side": 320, "sh_degree": 1, "sh_increase_every": 500,
             "densify_from": 200, "densify_until": 1000, "densify_every": 100,
-            "opacity_reset_every": 100_000, "max_gaussians": 60_000, "lr_means_init": 4e-4},
+            "opacity_reset_every": 100_000, "max_gaussians": 60_000, "lr_means_init": 4e-4,
+            # sparse SfM points give splats that cover much of a small image: the CPU
+            # rasteriser's cost grows with the (pixel, Gaussian) pairs, so start smaller
+            "init_scale": 0.5},
     # unit tests: tiny images, a few hundred iterations
     "test": {"iterations": 1000, "max_side": 96, "sh_degree": 0, "densify_from": 300,
              "densify_until": 700, "densify_every": 100, "opacity_reset_every": 100_000,
@@ -288,7 +292,8 @@ def train_reference(images: Sequence[np.ndarray], cameras: Sequence[Camera], poi
     train_idx, held_idx = split_views(len(data), cfg.holdout_every)
     extent = scene_extent([c for _, c in data])
     if init is None:
-        g = Gaussians.from_points(points, colors, sh_degree=cfg.sh_degree, init_opacity=cfg.init_opacity)
+        g = Gaussians.from_points(points, colors, sh_degree=cfg.sh_degree, init_opacity=cfg.init_opacity,
+                                  scale_factor=cfg.init_scale)
     else:
         g = init.detach().with_degree(cfg.sh_degree)
     tr = _Trainer(g, cfg, extent)
