@@ -36,9 +36,10 @@ class Projected:
 
 
 def camera_tensors(camera: Camera, device, dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    R = torch.as_tensor(camera.R, dtype=dtype, device=device)
-    t = torch.as_tensor(camera.t, dtype=dtype, device=device)
-    center = torch.as_tensor(camera.center, dtype=dtype, device=device)
+    # torch.tensor copies: a Camera's arrays may be read-only views
+    R = torch.tensor(camera.R, dtype=dtype, device=device)
+    t = torch.tensor(camera.t, dtype=dtype, device=device)
+    center = torch.tensor(camera.center, dtype=dtype, device=device)
     return R, t, center
 
 
