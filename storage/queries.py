@@ -68,13 +68,18 @@ class SiteInfo(BaseModel):
     snapshot_id: str
 
 
-class RoundInfo(BaseModel):
+class _RoundFields(BaseModel):
+    """What every round listing says of a round."""
+
     round: int
     status: str
     stages: list[str]
     frames: int
     localised: int
     image_size: tuple[int, int]
+
+
+class RoundInfo(_RoundFields):
     started: str | None = None
     completed: str | None = None
     tag: str | None = None
@@ -111,13 +116,7 @@ class SplatChange(BaseModel):
     regions: list[ChangedRegion]
 
 
-class RoundSummary(BaseModel):
-    round: int
-    status: str
-    stages: list[str]
-    frames: int
-    localised: int
-    image_size: tuple[int, int]
+class RoundSummary(_RoundFields):
     frame_changes: list[FrameChange]
     metrics: dict[str, Any]
     timings: dict[str, Any]
