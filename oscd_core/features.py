@@ -22,6 +22,7 @@ import torch
 from pydantic import BaseModel, Field
 
 from .errors import InputError
+from .config import preset_values
 
 log = logging.getLogger(__name__)
 
@@ -37,10 +38,7 @@ class FeatureConfig(BaseModel):
 
     @classmethod
     def preset(cls, name: str) -> "FeatureConfig":
-        try:
-            return cls(**FEATURE_PRESETS[name])
-        except KeyError:
-            raise InputError(f"unknown feature preset {name!r}; choose one of {sorted(FEATURE_PRESETS)}") from None
+        return cls(**preset_values(FEATURE_PRESETS, name, "feature"))
 
 
 FEATURE_PRESETS: dict[str, dict] = {

@@ -23,6 +23,7 @@ from tqdm.auto import tqdm
 
 from .camera import Camera
 from .errors import InputError
+from .config import preset_values
 from .features import FeatureConfig, Keypoints, as_float_rgb, get_extractor, mutual_nn_matches
 
 log = logging.getLogger(__name__)
@@ -65,10 +66,7 @@ class PoseConfig(BaseModel):
 
     @classmethod
     def preset(cls, name: str) -> "PoseConfig":
-        try:
-            p = dict(POSE_PRESETS[name])
-        except KeyError:
-            raise InputError(f"unknown pose preset {name!r}; choose one of {sorted(POSE_PRESETS)}") from None
+        p = preset_values(POSE_PRESETS, name, "pose")
         feats = FeatureConfig.preset(p.pop("features"))
         return cls(features=feats, **p)
 

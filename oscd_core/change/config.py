@@ -13,7 +13,7 @@ from typing import Literal
 
 from pydantic import BaseModel, Field
 
-from ..errors import InputError
+from ..config import preset_values
 from ..pose import PoseConfig
 
 
@@ -81,10 +81,7 @@ class ChangeConfig(BaseModel):
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "ChangeConfig":
-        try:
-            p = dict(CHANGE_PRESETS[name])
-        except KeyError:
-            raise InputError(f"unknown change-detection preset {name!r}; choose one of {sorted(CHANGE_PRESETS)}") from None
+        p = preset_values(CHANGE_PRESETS, name, "change-detection")
         pose = PoseConfig.preset(p.pop("pose"))
         cfg = cls(pose=pose, cues=CueConfig(**p.pop("cues", {})), fusion=FusionConfig(**p.pop("fusion", {})), **p)
         return cfg.model_copy(update=overrides) if overrides else cfg

@@ -20,6 +20,7 @@ from tqdm.auto import tqdm
 
 from ..camera import ColmapModel, read_colmap_model, undistort_colmap_model
 from ..errors import InputError, ReconstructionError
+from ..config import preset_values
 
 log = logging.getLogger(__name__)
 
@@ -45,10 +46,7 @@ class SfMConfig(BaseModel):
 
     @classmethod
     def preset(cls, name: str) -> "SfMConfig":
-        try:
-            return cls(**SFM_PRESETS[name])
-        except KeyError:
-            raise InputError(f"unknown SfM preset {name!r}; choose one of {sorted(SFM_PRESETS)}") from None
+        return cls(**preset_values(SFM_PRESETS, name, "SfM"))
 
 
 SFM_PRESETS: dict[str, dict] = {

@@ -23,6 +23,7 @@ from tqdm.auto import tqdm
 
 from ..camera import Camera
 from ..errors import InputError, ReconstructionError
+from ..config import preset_values
 from ..gaussians import Gaussians, rgb_to_sh
 from ..render import rasterize
 from .losses import photometric_loss, psnr
@@ -65,9 +66,7 @@ class TrainConfig(BaseModel):
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "TrainConfig":
-        if name not in TRAIN_PRESETS:
-            raise InputError(f"unknown training preset {name!r}; choose one of {sorted(TRAIN_PRESETS)}")
-        return cls(**{**TRAIN_PRESETS[name], **overrides})
+        return cls(**{**preset_values(TRAIN_PRESETS, name, "training"), **overrides})
 
 
 TRAIN_PRESETS: dict[str, dict] = {
