@@ -1,4 +1,4 @@
-"""The torch (packed-pairs) and tiles rasterisers against the brute-force oracle."""
+"""The torch (packed-pairs), numba (compiled tiles) and tiles rasterisers against the brute-force oracle."""
 
 from dataclasses import replace
 
@@ -34,7 +34,7 @@ def camera(w=32, h=24, eye=(0.1, -0.2, -3.0)):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-@pytest.mark.parametrize("backend", ["torch", "tiles"])
+@pytest.mark.parametrize("backend", ["torch", "numba", "tiles"])
 def test_forward_matches_brute_force(seed, backend):
     g = random_scene(80, seed)
     cam = camera()
@@ -47,7 +47,7 @@ def test_forward_matches_brute_force(seed, backend):
     assert (out.depth - d).abs().max() <= 1e-5
 
 
-@pytest.mark.parametrize("backend", ["torch", "tiles"])
+@pytest.mark.parametrize("backend", ["torch", "numba", "tiles"])
 def test_early_termination_is_exact(backend):
     # Stacked, nearly opaque Gaussians: many pixels reach T < 1e-4 and must stop there.
     g = random_scene(150, 7, opaque=True, spread=0.2)
@@ -62,7 +62,7 @@ def test_early_termination_is_exact(backend):
     assert (1 - out.alpha).min() < 1e-3
 
 
-@pytest.mark.parametrize("backend", ["torch", "tiles"])
+@pytest.mark.parametrize("backend", ["torch", "numba", "tiles"])
 def test_gradients_match_finite_differences(backend):
     g = random_scene(10, 3, dtype=torch.float64, degree=2)
     cam = camera(16, 12)
@@ -122,3 +122,31 @@ def test_behind_camera_is_culled():
     g.means[:, 2] = -5.0  # everything behind the camera
     out = rasterize(g, cam)
     assert out.n_pairs == 0 and not out.visible.any() and out.alpha.abs().max() == 0
+
+
+def test_numba_blend_weights_match_torch_backend():
+    g = random_scene(150, 9, degree=0)
+    cam = camera(40, 30)
+    a = blend_weights(g, cam, min_weight=1e-3, backend="torch")
+    b = blend_weights(g, cam, min_weight=1e-3, backend="numba")
+    assert len(a) > 1000 and len(a) == len(b)
+    assert torch.equal(a.pixel, b.pixel) and torch.equal(a.gaussian, b.gaussian)
+    assert (a.weight - b.weight).abs().max() <= 1e-6
+
+
+def test_numba_csr_weights_and_transpose():
+    from oscd_core.render.numba_backend import render_with_weights
+
+    g = random_scene(120, 10, degree=0)
+    cam = camera(40, 30)
+    colors = torch.rand(len(g), 3)
+    rgb, csr = render_with_weights(g, cam, colors)
+    ref = rasterize(g, cam, backend="torch", override_color=colors)
+    assert (rgb - ref.color).abs().max() <= 1e-5
+    W = torch.sparse_csr_tensor(torch.from_numpy(csr.crow), torch.from_numpy(csr.col).long(),
+                                torch.from_numpy(csr.val), (30 * 40, len(g))).to_dense()
+    crow_t, col_t, val_t = csr.transpose()
+    WT = torch.sparse_csr_tensor(torch.from_numpy(crow_t), torch.from_numpy(col_t).long(),
+                                 torch.from_numpy(val_t), (len(g), 30 * 40)).to_dense()
+    assert torch.equal(WT, W.T)
+    assert ((W @ colors).reshape(30, 40, 3) - ref.color).abs().max() <= 1e-5

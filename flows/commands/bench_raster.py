@@ -133,7 +133,7 @@ def bench_raster(
     allocator: str = typer.Option("tuned", help="tuned (mallopt, what the CLI uses), glibc (defaults) or both"),
     threads: int = typer.Option(0, help="torch CPU threads per row (0: torch's default)"),
 ) -> None:
-    """Rasteriser speed: packed pairs vs 16×16 tiles (CPU) or vs gsplat (CUDA)."""
+    """Rasteriser speed: packed pairs vs 16×16 tiles and vs the compiled numba tiles (CPU), or vs gsplat (CUDA)."""
     from oscd_core.errors import InputError
 
     if device not in ("cpu", "cuda"):
@@ -143,7 +143,7 @@ def bench_raster(
 
         if not torch.cuda.is_available():
             raise InputError("--device cuda: no CUDA device is visible on this machine")
-    backends = ["torch", "gsplat"] if device == "cuda" else ["torch", "tiles"]
+    backends = ["torch", "gsplat"] if device == "cuda" else ["torch", "numba", "tiles"]
     try:
         n_list = [int(x) for x in counts.split(",") if x]
         size_list = [tuple(int(v) for v in s.lower().split("x")) for s in sizes.split(",") if s]
@@ -154,8 +154,11 @@ def bench_raster(
     for alloc in allocs:
         rows += run_rows(backends, size_list, n_list, repeats, device, alloc, threads)
     print_table(rows)
-    result = {"rows": rows, "speedups": speedups(rows, backends[1], "torch") if device == "cpu"
-              else speedups(rows, "torch", "gsplat"), "cpu_count": os.cpu_count()}
+    if device == "cpu":   # packed pairs vs the tiles baseline, and the compiled tiles vs packed pairs
+        sp = speedups(rows, "tiles", "torch") + speedups(rows, "torch", "numba")
+    else:
+        sp = speedups(rows, "torch", "gsplat")
+    result = {"rows": rows, "speedups": sp, "cpu_count": os.cpu_count()}
     json_path.parent.mkdir(parents=True, exist_ok=True)
     json_path.write_text(json.dumps(result, indent=2))
     for s in result["speedups"]:

@@ -1,0 +1,431 @@
+"""The `numba` backend: the 3DGS tile rasteriser compiled for the CPU, forward and backward.
+
+On CPU the vectorised `torch` backend spends most of its time enumerating and sorting
+candidate (pixel, Gaussian) pairs. This backend does what the 3DGS CUDA kernels do,
+compiled with numba: Gaussians sorted once by depth are binned into 16×16 tiles, then
+every tile (in parallel) visits its Gaussians front to back, each only over the pixels
+of its box, with the same alpha rule (α = min(0.99, o·G) ≥ 1/255) and the same exact
+termination (stop before T·(1 − α) < 1e-4) as the other backends. The backward walks
+each tile back to front from the final transmittance (the 3DGS gradients; per list
+entry, then reduced serially, so no atomics and a deterministic result). Projection and
+SH stay in torch under autograd.
+For the online loop (METHOD.md §4) the same forward pass also emits the blending weights
+as CSR arrays of W_view (pixels × Gaussians, pixel then depth order) through per-tile
+buffers, and `csr_transpose` builds Wᵀ by a counting sort. Tested against the `torch`
+backend, the brute-force oracle and float64 finite differences.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..camera import Camera
+from ..gaussians import Gaussians
+from .projection import ALPHA_MAX, ALPHA_MIN, T_MIN, project, screen_radius
+from .types import BlendWeights, RenderOutput
+
+TILE = 16
+
+try:
+    import os
+
+    import numba
+    from numba import njit, prange
+
+    # numba's OpenMP layer keeps its idle workers spinning, which steals a core from torch
+    # and from other processes on a small machine; the work-queue layer does not spin.
+    if "NUMBA_THREADING_LAYER" not in os.environ:
+        numba.config.THREADING_LAYER = "workqueue"
+except ImportError:   # pragma: no cover - numba is a dependency; keep the import error readable
+    numba = None
+
+
+def numba_available() -> bool:
+    return numba is not None
+
+
+if numba is not None:
+
+    @njit(cache=True)
+    def _bin_tiles(order, x0, x1, y0, y1, tiles_x, tiles_y):
+        """Tile lists: for every tile the Gaussians (in `order`, i.e. front to back) whose
+        pixel box touches it. Returns (start offsets T+1, Gaussian indices, and offsets T+1
+        of a per-tile pair buffer large enough for every (pixel, Gaussian) box pair)."""
+        n_t = tiles_x * tiles_y
+        counts = np.zeros(n_t + 1, np.int64)
+        for k in range(order.shape[0]):
+            g = order[k]
+            for ty in range(y0[g] // TILE, y1[g] // TILE + 1):
+                for tx in range(x0[g] // TILE, x1[g] // TILE + 1):
+                    counts[ty * tiles_x + tx + 1] += 1
+        for t in range(n_t):
+            counts[t + 1] += counts[t]
+        lists = np.empty(counts[n_t], np.int32)
+        cursor = counts[:-1].copy()
+        cap = np.zeros(n_t + 1, np.int64)
+        for k in range(order.shape[0]):
+            g = order[k]
+            for ty in range(y0[g] // TILE, y1[g] // TILE + 1):
+                hy = min(y1[g], ty * TILE + TILE - 1) - max(y0[g], ty * TILE) + 1
+                for tx in range(x0[g] // TILE, x1[g] // TILE + 1):
+                    t = ty * tiles_x + tx
+                    lists[cursor[t]] = g
+                    cursor[t] += 1
+                    cap[t + 1] += hy * (min(x1[g], tx * TILE + TILE - 1) - max(x0[g], tx * TILE) + 1)
+        for t in range(n_t):
+            cap[t + 1] = cap[t] + min(cap[t + 1], TILE * TILE * (counts[t + 1] - counts[t]))
+        return counts, lists, cap
+
+    @njit(cache=True, inline="always")
+    def _tile_rect(t, tiles_x, width, height):
+        """Origin (x, y) and size (w, h) of tile t."""
+        tx0 = (t % tiles_x) * TILE
+        ty0 = (t // tiles_x) * TILE
+        return tx0, ty0, min(TILE, width - tx0), min(TILE, height - ty0)
+
+    # Arithmetic follows the dtype of `geom` (float32 or float64, for gradcheck): pixel
+    # centres come in `centres_x/_y` and constants in `k` = (-0.5, 1/255, 0.99) of that dtype.
+
+    @njit(cache=True)
+    def _tile_forward(t, starts, lists, geom, x0, x1, y0, y1, cx, cy, k, color, depth, width, height, tiles_x,
+                      min_weight, out_color, out_alpha, out_depth, counts, t_final, last, visible,
+                      with_weights, cap, buf_g, buf_w, buf_li):
+        """Composite one tile front to back, Gaussian by Gaussian over its box: colour/alpha/
+        depth, final transmittance, the last contributing list entry per pixel, `visible`;
+        with `with_weights`, every weight ≥ min_weight goes to the tile's buffer (from
+        cap[t]: Gaussian, weight, pixel within the tile) and counts[p] counts them."""
+        tx0, ty0, tw, th = _tile_rect(t, tiles_x, width, height)
+        T = np.ones(TILE * TILE, np.float64)
+        done = np.zeros(TILE * TILE, np.bool_)
+        n_done = 0
+        n_px = tw * th
+        C = color.shape[1]
+        n_pairs = 0
+        q = cap[t]
+        for j in range(starts[t], starts[t + 1]):
+            if n_done == n_px:
+                break
+            g = lists[j]
+            mx, my, a, b, c, op = geom[g, 0], geom[g, 1], geom[g, 2], geom[g, 3], geom[g, 4], geom[g, 5]
+            for y in range(max(y0[g], ty0), min(y1[g], ty0 + th - 1) + 1):
+                dy = cy[y] - my
+                for x in range(max(x0[g], tx0), min(x1[g], tx0 + tw - 1) + 1):
+                    li = (y - ty0) * TILE + (x - tx0)
+                    if done[li]:
+                        continue
+                    dx = cx[x] - mx
+                    power = k[0] * (a * dx * dx + c * dy * dy) - b * dx * dy
+                    if power > 0:
+                        continue
+                    araw = op * np.exp(power)
+                    if araw < k[1]:
+                        continue
+                    alpha = min(araw, k[2])
+                    test_t = T[li] * (1.0 - np.float64(alpha))
+                    if test_t < T_MIN:
+                        done[li] = True
+                        n_done += 1
+                        continue
+                    w = np.float64(alpha) * T[li]
+                    T[li] = test_t
+                    p = y * width + x
+                    n_pairs += 1
+                    visible[g] = True
+                    last[p] = j
+                    for ch in range(C):
+                        out_color[p, ch] += w * color[g, ch]
+                    out_alpha[p] += w
+                    out_depth[p] += w * depth[g]
+                    if with_weights and w >= min_weight:
+                        buf_g[q] = g
+                        buf_w[q] = w
+                        buf_li[q] = li
+                        q += 1
+                        counts[p] += 1
+        for li in range(TILE * TILE):
+            if li // TILE < th and li % TILE < tw:
+                t_final[(ty0 + li // TILE) * width + tx0 + li % TILE] = T[li]
+        return n_pairs, q - cap[t]
+
+    @njit(parallel=True, cache=True)
+    def _forward(starts, lists, geom, x0, x1, y0, y1, cx, cy, k, color, depth, width, height, tiles_x, min_weight,
+                 out_color, out_alpha, out_depth, counts, t_final, last, visible, with_weights, cap, buf_g, buf_w,
+                 buf_li, used):
+        n_t = starts.shape[0] - 1
+        pairs = np.zeros(n_t, np.int64)
+        for t in prange(n_t):
+            pairs[t], used[t] = _tile_forward(t, starts, lists, geom, x0, x1, y0, y1, cx, cy, k, color, depth, width,
+                                              height, tiles_x, min_weight, out_color, out_alpha, out_depth, counts,
+                                              t_final, last, visible, with_weights, cap, buf_g, buf_w, buf_li)
+        return pairs.sum()
+
+    @njit(parallel=True, cache=True)
+    def _scatter(cap, used, buf_g, buf_w, buf_li, crow, width, tiles_x, out_g, out_w):
+        """Tile buffers → CSR arrays of W (rows = pixels), depth order kept in every row."""
+        for t in prange(cap.shape[0] - 1):
+            tx0 = (t % tiles_x) * TILE
+            ty0 = (t // tiles_x) * TILE
+            cursor = np.zeros(TILE * TILE, np.int64)
+            for q in range(cap[t], cap[t] + used[t]):
+                li = buf_li[q]
+                p = (ty0 + li // TILE) * width + tx0 + li % TILE
+                z = crow[p] + cursor[li]
+                out_g[z] = buf_g[q]
+                out_w[z] = buf_w[q]
+                cursor[li] += 1
+
+    @njit(cache=True)
+    def _tile_backward(t, starts, lists, geom, x0, x1, y0, y1, cx, cy, k, color, depth, width, height, tiles_x,
+                       t_final, last, g_color, g_alpha, g_depth, buf):
+        """The 3DGS backward of one tile: back to front over its list, every pixel from its
+        final transmittance, with S = Σ_{later} wⱼvⱼ; the gradient of list entry j goes to
+        buf[j] (means2d 2, conic 3, opacity 1, colour C, depth 1)."""
+        tx0, ty0, tw, th = _tile_rect(t, tiles_x, width, height)
+        Tc = np.ones(TILE * TILE, np.float64)
+        S = np.zeros(TILE * TILE, np.float64)
+        j_end = starts[t] - 1          # the tile's last contributing list entry
+        for li in range(TILE * TILE):
+            if li // TILE < th and li % TILE < tw:
+                p = (ty0 + li // TILE) * width + tx0 + li % TILE
+                Tc[li] = t_final[p]
+                j_end = max(j_end, last[p])
+        C = color.shape[1]
+        for j in range(j_end, starts[t] - 1, -1):
+            g = lists[j]
+            mx, my, a, b, c, op = geom[g, 0], geom[g, 1], geom[g, 2], geom[g, 3], geom[g, 4], geom[g, 5]
+            for y in range(max(y0[g], ty0), min(y1[g], ty0 + th - 1) + 1):
+                dy = cy[y] - my
+                for x in range(max(x0[g], tx0), min(x1[g], tx0 + tw - 1) + 1):
+                    p = y * width + x
+                    if j > last[p]:
+                        continue
+                    dx = cx[x] - mx
+                    power = k[0] * (a * dx * dx + c * dy * dy) - b * dx * dy
+                    if power > 0:
+                        continue
+                    G = np.exp(power)
+                    araw = op * G
+                    if araw < k[1]:
+                        continue
+                    alpha = np.float64(min(araw, k[2]))
+                    li = (y - ty0) * TILE + (x - tx0)
+                    Ti = Tc[li] / (1.0 - alpha)
+                    w = alpha * Ti
+                    v = g_alpha[p] + g_depth[p] * depth[g]
+                    for ch in range(C):
+                        v += g_color[p, ch] * color[g, ch]
+                    d_alpha = Ti * v - S[li] / (1.0 - alpha)
+                    d_raw = 0.0 if araw > k[2] else d_alpha
+                    d_power = d_raw * araw
+                    buf[j, 0] += d_power * (a * dx + b * dy)
+                    buf[j, 1] += d_power * (b * dx + c * dy)
+                    buf[j, 2] += -0.5 * d_power * dx * dx
+                    buf[j, 3] += -d_power * dx * dy
+                    buf[j, 4] += -0.5 * d_power * dy * dy
+                    buf[j, 5] += d_raw * G
+                    for ch in range(C):
+                        buf[j, 6 + ch] += w * g_color[p, ch]
+                    buf[j, 6 + C] += w * g_depth[p]
+                    S[li] += w * v
+                    Tc[li] = Ti
+
+    @njit(parallel=True, cache=True)
+    def _backward(starts, lists, geom, x0, x1, y0, y1, cx, cy, k, color, depth, width, height, tiles_x,
+                  t_final, last, g_color, g_alpha, g_depth, n_gaussians):
+        buf = np.zeros((lists.shape[0], 7 + color.shape[1]), np.float64)
+        n_t = starts.shape[0] - 1
+        for t in prange(n_t):
+            _tile_backward(t, starts, lists, geom, x0, x1, y0, y1, cx, cy, k, color, depth, width, height, tiles_x,
+                           t_final, last, g_color, g_alpha, g_depth, buf)
+        acc = np.zeros((n_gaussians, buf.shape[1]), np.float64)
+        for j in range(lists.shape[0]):      # serial reduction: deterministic, no atomics
+            g = lists[j]
+            for q in range(buf.shape[1]):
+                acc[g, q] += buf[j, q]
+        return acc
+
+    @njit(cache=True)
+    def _csr_transpose(crow, col, val, n_cols):
+        n_rows = crow.shape[0] - 1
+        crow_t = np.zeros(n_cols + 1, np.int64)
+        for q in range(col.shape[0]):
+            crow_t[col[q] + 1] += 1
+        for i in range(n_cols):
+            crow_t[i + 1] += crow_t[i]
+        cursor = crow_t[:-1].copy()
+        col_t = np.empty(col.shape[0], np.int32)
+        val_t = np.empty(col.shape[0], val.dtype)
+        for r in range(n_rows):
+            for q in range(crow[r], crow[r + 1]):
+                z = cursor[col[q]]
+                col_t[z] = r
+                val_t[z] = val[q]
+                cursor[col[q]] = z + 1
+        return crow_t, col_t, val_t
+
+
+def _require() -> None:
+    if numba is None:
+        raise ImportError("the 'numba' rasteriser backend needs the numba package (pip install numba)")
+
+
+class _Tiles:
+    """Depth order, integer pixel boxes and 16×16 tile lists of one projected view, with
+    the geometry rows (mx, my, a, b, c, opacity) as numpy in the projection's dtype."""
+
+    def __init__(self, means2d, conic, opacity, depth, valid, cov2d, width: int, height: int):
+        _require()
+        numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
+        with torch.no_grad():
+            o = opacity.clamp_min(ALPHA_MIN)
+            r2 = 2.0 * torch.log(o / ALPHA_MIN)
+            ex = torch.sqrt(r2 * cov2d[:, 0].clamp_min(0))
+            ey = torch.sqrt(r2 * cov2d[:, 2].clamp_min(0))
+            mx, my = means2d[:, 0], means2d[:, 1]
+            x0 = torch.ceil(mx - ex - 0.5).clamp_min(0)
+            x1 = torch.floor(mx + ex - 0.5).clamp_max(width - 1)
+            y0 = torch.ceil(my - ey - 0.5).clamp_min(0)
+            y1 = torch.floor(my + ey - 0.5).clamp_max(height - 1)
+            finite = torch.isfinite(x0) & torch.isfinite(x1) & torch.isfinite(y0) & torch.isfinite(y1)
+            ok = valid & finite & (x1 >= x0) & (y1 >= y0)
+            idx = torch.nonzero(ok).squeeze(1)
+            order = idx[torch.argsort(depth[idx], stable=True)].to(torch.int32).cpu().numpy()
+            self.boxes = tuple(torch.where(ok, v, torch.zeros_like(v)).to(torch.int32).cpu().numpy()
+                               for v in (x0, x1, y0, y1))
+            self.geom = torch.cat([means2d, conic, opacity[:, None]], 1).cpu().contiguous().numpy()
+        dt = self.geom.dtype
+        self.width, self.height = width, height
+        self.tiles_x = -(-width // TILE)
+        self.starts, self.lists, self.cap = _bin_tiles(order, *self.boxes, self.tiles_x, -(-height // TILE))
+        self.cx = (np.arange(width) + 0.5).astype(dt)
+        self.cy = (np.arange(height) + 0.5).astype(dt)
+        self.k = np.array([-0.5, ALPHA_MIN, ALPHA_MAX], dt)
+
+    def args(self):
+        return (self.starts, self.lists, self.geom, *self.boxes, self.cx, self.cy, self.k)
+
+    def forward(self, color: np.ndarray, depth: np.ndarray, min_weight: float = 0.0, with_weights: bool = False):
+        """One pass: colour P×C, alpha, depth (float64), final transmittance, last list entry
+        per pixel, visible, n_pairs, and (with `with_weights`) the CSR arrays of W."""
+        W, H = self.width, self.height
+        P, C, N = W * H, color.shape[1], color.shape[0]
+        out_color = np.zeros((P, C), np.float64)
+        out_alpha = np.zeros(P, np.float64)
+        out_depth = np.zeros(P, np.float64)
+        counts = np.zeros(P, np.int64)
+        t_final = np.ones(P, np.float64)
+        last = np.full(P, -1, np.int64)
+        visible = np.zeros(N, np.bool_)
+        n_buf = int(self.cap[-1]) if with_weights else 1
+        buf_g, buf_w, buf_li = np.empty(n_buf, np.int32), np.empty(n_buf, np.float32), np.empty(n_buf, np.uint8)
+        used = np.zeros(len(self.cap) - 1, np.int64)
+        n_pairs = _forward(*self.args(), color, depth, W, H, self.tiles_x, float(max(min_weight, 0.0)), out_color,
+                           out_alpha, out_depth, counts, t_final, last, visible, with_weights, self.cap, buf_g, buf_w,
+                           buf_li, used)
+        csr = None
+        if with_weights:
+            crow = np.zeros(P + 1, np.int64)
+            np.cumsum(counts, out=crow[1:])
+            out_g = np.empty(int(crow[-1]), np.int32)
+            out_w = np.empty(int(crow[-1]), np.float32)
+            _scatter(self.cap, used, buf_g, buf_w, buf_li, crow, W, self.tiles_x, out_g, out_w)
+            csr = (crow, out_g, out_w)
+        return out_color, out_alpha, out_depth, t_final, last, visible, int(n_pairs), csr
+
+
+class _Composite(torch.autograd.Function):
+    """Compositing through the compiled kernels, with the 3DGS backward (also compiled)."""
+
+    @staticmethod
+    def forward(ctx, means2d, conic, opacity, color, depth, valid, cov2d, width, height):
+        tiles = _Tiles(means2d.detach(), conic.detach(), opacity.detach(), depth.detach(), valid, cov2d.detach(),
+                       width, height)
+        col = color.detach().cpu().contiguous().numpy()
+        dep = depth.detach().cpu().contiguous().numpy()
+        out_c, out_a, out_d, t_final, last, visible, n_pairs, _ = tiles.forward(col, dep)
+        ctx.saved = (tiles, col, dep, t_final, last)
+        dt = color.dtype
+        vis, pairs = torch.from_numpy(visible), torch.tensor(n_pairs)
+        ctx.mark_non_differentiable(vis, pairs)
+        return (torch.from_numpy(out_c).to(dt), torch.from_numpy(out_a).to(dt), torch.from_numpy(out_d).to(dt),
+                vis, pairs)
+
+    @staticmethod
+    def backward(ctx, g_color, g_alpha, g_depth, _g_vis, _g_pairs):
+        tiles, col, dep, t_final, last = ctx.saved
+        acc = _backward(*tiles.args(), col, dep, tiles.width, tiles.height, tiles.tiles_x, t_final, last,
+                        g_color.detach().to(torch.float64).contiguous().numpy(),
+                        g_alpha.detach().to(torch.float64).contiguous().numpy(),
+                        g_depth.detach().to(torch.float64).contiguous().numpy(), col.shape[0])
+        a = torch.from_numpy(acc).to(g_color.dtype)
+        C = col.shape[1]
+        return a[:, 0:2], a[:, 2:5], a[:, 5], a[:, 6:6 + C], a[:, 6 + C], None, None, None, None
+
+
+def rasterize_numba(gaussians: Gaussians, camera: Camera, sh_degree: int | None = None,
+                    background: torch.Tensor | None = None, override_color: torch.Tensor | None = None,
+                    near: float = 0.01) -> RenderOutput:
+    """The `rasterize` contract on CPU tensors, differentiable (projection under autograd,
+    compositing forward and backward in the compiled kernels)."""
+    if gaussians.means.device.type != "cpu":
+        raise ValueError("the 'numba' rasteriser runs on CPU tensors; use 'torch' or 'gsplat' on CUDA")
+    proj = project(gaussians, camera, sh_degree, override_color, near)
+    means2d = proj.means2d
+    if means2d.requires_grad:
+        means2d.retain_grad()
+    W, H = camera.width, camera.height
+    color, alpha, depth, visible, n_pairs = _Composite.apply(means2d, proj.conic, proj.opacity, proj.color, proj.depth,
+                                                    proj.valid, proj.cov2d, W, H)
+    if background is not None:
+        color = color + (1.0 - alpha)[:, None] * background.to(color)
+    radii = torch.zeros(len(gaussians), dtype=torch.int32)
+    if visible.any():
+        radii[visible] = screen_radius(proj)[visible].to(torch.int32)
+    return RenderOutput(color.reshape(H, W, -1), alpha.reshape(H, W), depth.reshape(H, W), radii, visible,
+                        means2d, int(n_pairs))
+
+
+def render_with_weights(gaussians: Gaussians, camera: Camera, colors: torch.Tensor, min_weight: float = 0.0,
+                        near: float = 0.01) -> tuple[torch.Tensor, "WeightsCSR"]:
+    """One forward pass giving the H×W×C render of `colors` (N×C) and W_view as CSR."""
+    with torch.no_grad():
+        proj = project(gaussians, camera, 0, colors, near)
+        W, H = camera.width, camera.height
+        tiles = _Tiles(proj.means2d, proj.conic, proj.opacity, proj.depth, proj.valid, proj.cov2d, W, H)
+        col, *_, (crow, g, w) = tiles.forward(proj.color.float().contiguous().numpy(),
+                                              proj.depth.float().contiguous().numpy(), min_weight, True)
+    return (torch.from_numpy(col.astype(np.float32)).reshape(H, W, -1),
+            WeightsCSR(crow, g, w, H, W, len(gaussians)))
+
+
+class WeightsCSR:
+    """W_view as CSR numpy arrays (rows = pixels y·W + x, columns = Gaussians), with
+    the `BlendWeights` view of the same triples."""
+
+    def __init__(self, crow: np.ndarray, col: np.ndarray, val: np.ndarray, height: int, width: int, n_gaussians: int):
+        self.crow, self.col, self.val = crow, col, val
+        self.height, self.width, self.n_gaussians = height, width, n_gaussians
+
+    def transpose(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """CSR arrays of Wᵀ (Gaussians × pixels), by a counting sort (order kept)."""
+        return csr_transpose(self.crow, self.col, self.val, self.n_gaussians)
+
+    def to_blend_weights(self) -> BlendWeights:
+        pix = torch.repeat_interleave(torch.arange(self.height * self.width), torch.from_numpy(np.diff(self.crow)))
+        return BlendWeights(pix, torch.from_numpy(self.col).long(), torch.from_numpy(self.val), self.height, self.width,
+                            self.n_gaussians)
+
+
+def csr_transpose(crow: np.ndarray, col: np.ndarray, val: np.ndarray, n_cols: int):
+    """(crow_t, col_t, val_t) of the transpose of a CSR matrix with `n_cols` columns."""
+    _require()
+    return _csr_transpose(np.ascontiguousarray(crow, np.int64), np.ascontiguousarray(col, np.int32),
+                          np.ascontiguousarray(val), int(n_cols))
+
+
+def blend_weights_numba(gaussians: Gaussians, camera: Camera, min_weight: float = 0.0, near: float = 0.01) -> BlendWeights:
+    """`blend_weights` through the compiled tile rasteriser."""
+    zeros = torch.zeros(len(gaussians), 1)
+    _, csr = render_with_weights(gaussians, camera, zeros, min_weight, near)
+    return csr.to_blend_weights()
