@@ -77,14 +77,14 @@ TRAIN_PRESETS: dict[str, dict] = {
     # this project's 2-core CPU machines: small images, short schedule, no opacity reset
     "cpu": {"iterations": 1500, "max_side": 320, "sh_degree": 1, "sh_increase_every": 500,
             "densify_from": 200, "densify_until": 1000, "densify_every": 100,
-            "opacity_reset_every": 100_000, "max_gaussians": 60_000, "lr_means_init": 4e-4,
+            "opacity_reset_every": 100_000, "max_gaussians": 60_000, "lr_means_init": 4e-4, "backend": "numba",
             # sparse SfM points give splats that cover much of a small image: the CPU
             # rasteriser's cost grows with the (pixel, Gaussian) pairs, so start smaller
             "init_scale": 0.5},
     # unit tests: tiny images, a few hundred iterations
     "test": {"iterations": 1000, "max_side": 96, "sh_degree": 0, "densify_from": 300,
              "densify_until": 700, "densify_every": 100, "opacity_reset_every": 100_000,
-             "max_gaussians": 1200, "lr_means_init": 4e-4},
+             "max_gaussians": 1200, "lr_means_init": 4e-4, "backend": "numba"},
 }
 
 
