@@ -187,27 +187,47 @@ class XFeatExtractor(FeatureExtractor):
         return x, w0, h0, w0 / w, h0 / h
 
     @torch.inference_mode()
-    def detect(self, image, top_k: int | None = None) -> Keypoints:
+    def detect(self, image, top_k: int | None = None, with_dense: bool = False):
+        """Top-k keypoints with descriptors; with `with_dense`, also the dense map of the same
+        network pass (what `dense` returns), as (Keypoints, h×w×64)."""
         x, w0, h0, sx, sy = self._prepare(image)
         top_k = self.config.top_k if top_k is None else int(top_k)
-        out = self.model.detectAndCompute(x, top_k=top_k, detection_threshold=self.config.detection_threshold)[0]
+        captured = {}
+
+        def keep_dense(_module, _inputs, outputs) -> None:   # must return None: a value would replace the output
+            captured["M1"] = outputs[0]
+
+        hook = self.model.net.register_forward_hook(keep_dense) if with_dense else None
+        try:
+            out = self.model.detectAndCompute(x, top_k=top_k, detection_threshold=self.config.detection_threshold)[0]
+        finally:
+            if hook is not None:
+                hook.remove()
         kp = out["keypoints"].float().cpu().numpy()
         # integer pixel indices of the working image -> continuous coordinates of the input image
         xy = np.empty_like(kp, dtype=np.float32)
         xy[:, 0] = (kp[:, 0] + 0.5) * sx
         xy[:, 1] = (kp[:, 1] + 0.5) * sy
-        return Keypoints(xy, out["scores"].float().cpu().numpy(),
-                         out["descriptors"].float().cpu().numpy(), (w0, h0))
+        kps = Keypoints(xy, out["scores"].float().cpu().numpy(), out["descriptors"].float().cpu().numpy(), (w0, h0))
+        if not with_dense:
+            return kps
+        return kps, self._dense_map(captured["M1"])
+
+    @staticmethod
+    def _dense_map(M1: torch.Tensor, normalize: bool = True) -> torch.Tensor:
+        if normalize:
+            M1 = torch.nn.functional.normalize(M1, dim=1)
+        return M1[0].permute(1, 2, 0).contiguous()
 
     @torch.inference_mode()
     def dense(self, image, normalize: bool = True) -> torch.Tensor:
-        """h×w×64 descriptor map (h = H'/8, w = W'/8 of the working size), L2-normalised per
-        cell when `normalize`; cell (i, j) covers the image region [j, j+1)·W/w × [i, i+1)·H/h."""
+        """h×w×64 descriptor map of the network input XFeat detects on (the working size
+        resized to multiples of 32, so h = H'/8 rounded down to a multiple of 4), L2-normalised
+        per cell when `normalize`; the grid covers the whole image."""
         x, *_ = self._prepare(image)
+        x, _, _ = self.model.preprocess_tensor(x)
         feats, _, _ = self.model.net(x)
-        if normalize:
-            feats = torch.nn.functional.normalize(feats, dim=1)
-        return feats[0].permute(1, 2, 0).contiguous()
+        return self._dense_map(feats, normalize)
 
 
 EXTRACTORS: dict[str, type[FeatureExtractor]] = {"xfeat": XFeatExtractor}

@@ -451,6 +451,7 @@ class PoseResult:
     retrieved: list[str] = field(default_factory=list)
     candidates: list[str] = field(default_factory=list)   # the re-ranked shortlist, best first
     timings_ms: dict[str, float] = field(default_factory=dict)
+    dense: torch.Tensor | None = field(default=None, repr=False)   # the frame's dense XFeat map, on request
 
     @property
     def ok(self) -> bool:
@@ -489,15 +490,18 @@ class Localiser:
         self._gdesc = torch.from_numpy(index.global_descriptors.astype(np.float32))
         self._vocab = torch.from_numpy(index.vocabulary.astype(np.float32))
 
-    def localise(self, image, camera: Camera) -> PoseResult:
+    def localise(self, image, camera: Camera, with_dense: bool = False) -> PoseResult:
         """Estimate the world-to-camera pose of one frame with intrinsics `camera`. Never raises
-        for a bad frame: returns status 'unlocalised' with the reason."""
+        for a bad frame: returns status 'unlocalised' with the reason. `with_dense`: also
+        return the frame's dense XFeat map from the same network pass (the feature cue's input)."""
         cfg = self.config
         timings = {"descriptors": 0.0, "retrieval": 0.0, "pose": 0.0}
         t0 = time.perf_counter()
         try:
             img = as_float_rgb(image)
-            q = self.extractor.detect(img)
+            q = self.extractor.detect(img, with_dense=with_dense)
+            if with_dense:
+                q, dense = q
         except Exception as exc:
             log.warning("frame could not be read/featurised: %s", exc)
             return PoseResult("unlocalised", f"unreadable frame: {exc}", timings_ms=timings)
@@ -558,7 +562,8 @@ class Localiser:
         if n_inl < cfg.min_inliers:
             return PoseResult("unlocalised", f"only {n_inl} PnP inliers (< {cfg.min_inliers})",
                               inliers=n_inl, matches=n_match, retrieved=retrieved, candidates=candidates, timings_ms=timings)
-        return PoseResult("ok", "", cam.with_pose(R, t), n_inl, n_match, retrieved, candidates, timings)
+        return PoseResult("ok", "", cam.with_pose(R, t), n_inl, n_match, retrieved, candidates, timings,
+                          dense if with_dense else None)
 
 
 def pose_errors(est: Camera, gt: Camera) -> tuple[float, float]:

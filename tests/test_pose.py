@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from oscd_core.camera import Camera, read_colmap_model, undistort_colmap_model
 from oscd_core.pose import (Localiser, PoseConfig, PoseIndex, build_pose_index, estimate_pose_pnp,
@@ -186,6 +187,11 @@ def test_room_localisation_and_serialisation(room):
     r1 = loc.localise(room["images"][i], room["cams"][i])
     r2 = Localiser(back, room["config"]).localise(room["images"][i], room["cams"][i])
     assert np.allclose(r1.camera.R, r2.camera.R) and np.allclose(r1.camera.t, r2.camera.t)
+    # the dense map handed to the feature cue comes from the same XFeat pass, unchanged pose
+    r3 = loc.localise(room["images"][i], room["cams"][i], with_dense=True)
+    assert r3.status == "ok" and np.allclose(r3.camera.R, r1.camera.R) and np.allclose(r3.camera.t, r1.camera.t)
+    assert r1.dense is None and r3.dense is not None
+    assert torch.allclose(r3.dense, loc.extractor.dense(room["images"][i]), atol=1e-6)
 
 
 def test_different_place_is_unlocalised_not_raised(room):
