@@ -168,6 +168,33 @@ def test_cues_normalised_and_localised():
     assert fc.shape == (48, 64) and float(fc.max()) == pytest.approx(1.0, abs=1e-6) and float(fc[0, 0]) == 0.0
 
 
+def test_structure_pixel_cue_ignores_a_shadow_but_not_an_edit():
+    rng = np.random.default_rng(1)
+    ref = cv2.GaussianBlur(rng.random((96, 128, 3)).astype(np.float32), (0, 0), 1.5)
+    shadow = ref.copy()
+    shadow[:, 64:] *= 0.5                       # a cast shadow / exposure drop over half the view
+    edit = ref.copy()
+    edit[30:60, 20:50] = ref[::-1, ::-1][30:60, 20:50]   # new texture in one region
+    inside = np.zeros((96, 128), bool)
+    inside[30:60, 20:50] = True
+    far = np.ones((96, 128), bool)
+    far[:, 56:72] = False                       # away from the shadow boundary
+    raw = {k: pixel_cue(shadow, ref, CueConfig(pixel_cue=k), normalise=False).numpy()
+           for k in ("structure", "invariant", "l1_dssim")}
+    assert raw["structure"][far].mean() < 0.02            # a local gain leaves the structure term at 1
+    assert raw["invariant"][far].mean() < 0.05            # ... and the chromaticity
+    assert raw["l1_dssim"][far & (np.arange(128) >= 64)].mean() > 0.1   # the paper's cue fires on it
+    for kind in ("structure", "invariant"):
+        s_edit = pixel_cue(edit, ref, CueConfig(pixel_cue=kind)).numpy()
+        assert s_edit[inside].mean() > 5 * s_edit[~inside].mean()
+    # a repaint of a flat surface: no structure to compare, the chromaticity term sees it
+    flat = np.full((96, 128, 3), 0.5, np.float32)
+    paint = flat.copy()
+    paint[30:60, 20:50] = (0.7, 0.4, 0.3)
+    inv = pixel_cue(paint, flat, CueConfig(pixel_cue="invariant"), normalise=False).numpy()
+    assert inv[35:55, 25:45].mean() > 10 * max(inv[~inside].mean(), 1e-3)
+
+
 def test_sam2_plugin_plumbing_with_a_tiny_random_model():
     pytest.importorskip("transformers")
     from transformers import Sam2Config, Sam2HieraDetConfig, Sam2Model, Sam2VisionConfig
@@ -259,11 +286,13 @@ def tiny_sites(tmp_path_factory):
     from oscd_core.recon.train import TrainConfig
     from oscd_core.synthetic import cached_site, get_preset
 
-    site = cached_site("tiny", 0)
+    # seed 1: its changes are visible at 160×120 (seed 0's one change is a subtle retexture
+    # that no method separates there: F1 ≈ 0.25 for the online masks and every baseline)
+    site = cached_site("tiny", 1)
     base = get_preset("tiny")
     dcfg = base.model_copy(update={"name": "tiny_indoor_ff_distractors_only",
                                    "changes": base.changes.model_copy(update={"n_changes": (0, 0)})})
-    dis = cached_site(dcfg, 0)
+    dis = cached_site(dcfg, 1)
     ref_a = (site / "reference_scene" / "images" / "ref_0000.png").read_bytes()
     assert ref_a == (dis / "reference_scene" / "images" / "ref_0000.png").read_bytes()  # same reference capture
     tc = TrainConfig.preset("test", iterations=300, max_side=160, holdout_every=0)
@@ -304,8 +333,9 @@ def test_end_to_end_tiny_site_beats_pairwise(tiny_sites):
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
     "known limitation of L_SSF with per-image min-max cues (METHOD.md §3-4): every frame's cue is stretched to "
-    "[0, 1], so the top of a change-free frame's cue (shadows of the moved light) still passes the ~0.9 adaptive "
-    "threshold; measured on the tiny site: 3.8% of pixels flagged online, 9.7% after refinement (issue 5 report)"))
+    "[0, 1], and the moved light's new shadow edges are real structure changes, so the top of a change-free "
+    "frame's cue still passes the ~0.9 adaptive threshold; measured on tiny seed 1: 10.2% of pixels flagged "
+    "online, 15.1% after refinement, 11.1% by the pairwise baseline"))
 def test_distractor_only_round_gives_near_empty_masks(tiny_sites):
     site, dis, ref, index = tiny_sites
     det, res, gt = _run_round(dis, ref, index, ChangeConfig.preset("cpu"))

@@ -127,8 +127,9 @@ def run_detect(scene: Path, out: Path, preset: str = "cpu", iters: int | None = 
 # ---------------------------------------------------------------------------------------
 # the benchmark
 # ---------------------------------------------------------------------------------------
-def _time_fusion(state, n_steps: int) -> tuple[float, float, float]:
-    """(sparse s/step, autograd s/step, max |Δloss|) for the same steps on the same views."""
+def _time_fusion(state, n_steps: int, backend: str) -> tuple[float, float, float]:
+    """(sparse s/step, autograd s/step, max |Δloss|) for the same steps on the same views;
+    the autograd path re-rasterises R_change with `backend` at every step."""
     from oscd_core.change import fusion
 
     rng = np.random.default_rng(0)
@@ -138,7 +139,7 @@ def _time_fusion(state, n_steps: int) -> tuple[float, float, float]:
         st = state.fork()
         st.reset()
         t0 = time.perf_counter()
-        losses = [fusion.fusion_step(st, i, path) for i in idx]
+        losses = [fusion.fusion_step(st, i, path, backend) for i in idx]
         res[path] = ((time.perf_counter() - t0) / n_steps, losses)
     dl = float(np.max(np.abs(np.array(res["sparse"][1]) - np.array(res["autograd"][1]))))
     return res["sparse"][0], res["autograd"][0], dl
@@ -192,8 +193,12 @@ def bench_scene(scene: Path, cache: Path, preset: str, train_preset: str, refine
     }
     # fusion speed: autograd rasteriser path vs sparse path, the same steps
     if state0.views and speed_steps > 0:
-        ts, ta, dl = _time_fusion(state0, speed_steps)
-        out["fusion_ms_per_step"] = {"sparse": ts * 1e3, "autograd": ta * 1e3, "max_loss_diff": dl}
+        from oscd_core.render.numba_backend import numba_available
+
+        backend = "numba" if numba_available() else "torch"   # the fastest differentiable CPU rasteriser
+        ts, ta, dl = _time_fusion(state0, speed_steps, backend)
+        out["fusion_ms_per_step"] = {"sparse": ts * 1e3, "autograd": ta * 1e3, "max_loss_diff": dl,
+                                     "autograd_backend": backend}
         out["fusion_speedup"] = ta / ts
     # n_iter sweep: same poses and cues, fusion re-run; FPS = frames / (measured non-fusion time + fusion time)
     non_fusion_s = sum(sum(v for k, v in r.timings_ms.items() if k != "fusion") for r in results) / 1e3

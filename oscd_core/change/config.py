@@ -20,6 +20,12 @@ from ..pose import PoseConfig
 class CueConfig(BaseModel):
     """Change cues C = C_pix + C_feat (METHOD.md §3)."""
 
+    pixel_cue: Literal["invariant", "structure", "l1_dssim"] = Field(
+        "invariant", description="C_pix: 'l1_dssim' = the paper's 0.8·L1 + 0.2·(1 − SSIM); 'structure' = 1 − the "
+        "SSIM structure term σ_xy/(σ_x σ_y), unchanged by a local gain (shadow, exposure); 'invariant' = "
+        "structure + chroma_weight·|chromaticity difference|, which also sees a repaint of a flat surface "
+        "(chosen by dev-suite measurements, see README)")
+    chroma_weight: float = Field(2.0, description="weight of the chromaticity term of the 'invariant' pixel cue")
     l1_weight: float = Field(0.8, description="weight of the mean-over-channels L1 term of C_pix")
     dssim_weight: float = Field(0.2, description="weight of the (1 - SSIM) term of C_pix")
     ssim_window: int = Field(11, description="SSIM Gaussian window size (px)")
@@ -27,6 +33,8 @@ class CueConfig(BaseModel):
     feature: str = Field("xfeat", description="dense feature plug-in: 'xfeat', 'sam2' or 'none'")
     feature_weight: float = Field(1.0, description="C = C_pix + feature_weight * C_feat (paper: 1)")
     feature_max_side: int = Field(640, description="images are fed to the feature extractor at most this large")
+    feature_upsample: float = Field(2.0, description="frame and render are enlarged by this factor before the "
+                                    "dense extractor (XFeat's map is 1/8 of its input: 2 gives a 1/4-resolution cue)")
     sam2_model: str = Field("facebook/sam2.1-hiera-tiny",
                             description="SAM2 weights: a local folder or a HuggingFace id already in the cache")
     sam2_input_size: int = Field(1024, description="square SAM2 input; aspect kept, zero-padded")
@@ -75,7 +83,9 @@ class ChangeConfig(BaseModel):
     baselines: BaselineConfig = Field(default_factory=BaselineConfig)
     pose: PoseConfig = Field(default_factory=PoseConfig)
     max_side: int = Field(0, description="frames are processed at most this large (0: full size)")
-    render_backend: str = Field("torch", description="rasteriser backend of the reference renders")
+    render_backend: Literal["auto", "numba", "torch"] = Field(
+        "auto", description="rasteriser of the reference renders: numba (compiled CPU tiles), torch, or auto "
+        "(numba when installed)")
     device: Literal["auto", "cpu", "cuda"] = "auto"
     keep_cues: bool = Field(False, description="return the cue maps with every FrameResult")
 
@@ -92,11 +102,11 @@ class ChangeConfig(BaseModel):
 
 CHANGE_PRESETS: dict[str, dict] = {
     # 2-core CPU: frames up to 640 px (the 320x240 dev suite at full size), sparse fusion, XFeat cue
-    "cpu": {"pose": "cpu", "device": "cpu", "max_side": 640, "cues": {"feature_max_side": 640},
+    "cpu": {"pose": "cpu", "device": "cpu", "max_side": 640, "cues": {"feature_max_side": 1280},
             "fusion": {"path": "sparse"}},
     # GPU: the paper's resolution class (1008x560), CUDA rasteriser when gsplat is present
-    "gpu": {"pose": "gpu", "device": "cuda", "max_side": 1008, "cues": {"feature_max_side": 1024},
-            "fusion": {"path": "sparse"}, "render_backend": "torch"},
+    "gpu": {"pose": "gpu", "device": "cuda", "max_side": 1008, "cues": {"feature_max_side": 2048},
+            "fusion": {"path": "sparse"}},
 }
 
 

@@ -1,7 +1,10 @@
 """Change cues between a real frame and the reference rendered at its pose (METHOD.md §3).
 
-Pixel cue C_pix = 0.8·|I_inf − I_ren|₁ (mean over channels) + 0.2·(1 − SSIM) with an
-11×11 Gaussian window (σ = 1.5, kornia), feature cue C_feat = Σ_d |f_inf − f_ren| on
+Pixel cue C_pix: the paper's 0.8·|I_inf − I_ren|₁ (mean over channels) + 0.2·(1 − SSIM)
+with an 11×11 Gaussian window (σ = 1.5, kornia), or (default, measured better on the
+dev suite) the illumination-invariant cue: 1 − SSIM's structure term plus the windowed
+chromaticity difference; a shadow or an exposure change leaves both near 0, a new
+object, texture or paint does not. Feature cue C_feat = Σ_d |f_inf − f_ren| on
 a dense feature grid, bilinearly upsampled; each min–max normalised on its own (the
 official code re-normalises C_feat with C_pix's range, an apparent bug), C = C_pix + C_feat.
 Dense features come from plug-ins chosen by name: `xfeat` (default), `sam2`, `none`.
@@ -48,14 +51,57 @@ def ssim_map(a: torch.Tensor, b: torch.Tensor, window: int = 11) -> torch.Tensor
     return kornia.metrics.ssim(a, b, window, max_val=1.0, padding="same").mean(1)[0]
 
 
+def structure_map(a: torch.Tensor, b: torch.Tensor, window: int = 11, sigma: float = 1.5) -> torch.Tensor:
+    """SSIM's structure term s = (σ_ab + C₃)/(σ_a σ_b + C₃), C₃ = (0.03)²/2, per pixel (mean over
+    channels) with the same Gaussian window: a local gain (shadow, exposure) leaves it at 1."""
+    import kornia
+
+    k = kornia.filters.get_gaussian_kernel2d((window, window), (sigma, sigma))
+
+    def blur(x):
+        return kornia.filters.filter2d(x, k, border_type="reflect")
+
+    ma, mb = blur(a), blur(b)
+    va = (blur(a * a) - ma * ma).clamp_min(0)
+    vb = (blur(b * b) - mb * mb).clamp_min(0)
+    cab = blur(a * b) - ma * mb
+    c3 = 0.5 * 0.03 ** 2
+    return ((cab + c3) / (torch.sqrt(va * vb) + c3)).mean(1)[0]
+
+
+def chromaticity_difference(a: torch.Tensor, b: torch.Tensor, window: int = 11, sigma: float = 1.5,
+                            eps: float = 0.05) -> torch.Tensor:
+    """Σ_c |a_c/Σa − b_c/Σb| (H×W), averaged over the Gaussian window: a change of colour, not of
+    brightness (a shadow or exposure change scales all channels alike). `eps` damps dark pixels."""
+    import kornia
+
+    k = kornia.filters.get_gaussian_kernel2d((window, window), (sigma, sigma))
+    ca = a / (a.sum(1, keepdim=True) + eps)
+    cb = b / (b.sum(1, keepdim=True) + eps)
+    return kornia.filters.filter2d((ca - cb).abs(), k, border_type="reflect").sum(1)[0]
+
+
+def _pixel_cue(a: torch.Tensor, b: torch.Tensor, cfg: CueConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    """(C_pix before normalisation, SSIM map) of two 1×3×H×W images."""
+    s = ssim_map(a, b, cfg.ssim_window)
+    if cfg.pixel_cue in ("structure", "invariant"):
+        c = (1.0 - structure_map(a, b, cfg.ssim_window, cfg.ssim_sigma)).clamp_min(0)
+        if cfg.pixel_cue == "invariant":
+            c = c + cfg.chroma_weight * chromaticity_difference(a, b, cfg.ssim_window, cfg.ssim_sigma)
+        return c, s
+    l1 = (a - b).abs().mean(1)[0]
+    return cfg.l1_weight * l1 + cfg.dssim_weight * (1.0 - s), s
+
+
 def pixel_cue(inference, rendered, config: CueConfig | None = None, normalise: bool = True) -> torch.Tensor:
-    """C_pix (H×W) = l1_weight·mean_c|I_inf − I_ren| + dssim_weight·(1 − SSIM), min–max normalised."""
+    """C_pix (H×W), min–max normalised: `l1_dssim` = l1_weight·mean_c|I_inf − I_ren| +
+    dssim_weight·(1 − SSIM) (the paper), `structure` = 1 − SSIM's structure term,
+    `invariant` = structure + chroma_weight·chromaticity difference."""
     cfg = config or CueConfig()
     a, b = _to_chw(inference), _to_chw(rendered)
     if a.shape != b.shape:
         raise InputError(f"pixel cue: image {tuple(a.shape[2:])} and render {tuple(b.shape[2:])} differ in size")
-    l1 = (a - b).abs().mean(1)[0]
-    c = cfg.l1_weight * l1 + cfg.dssim_weight * (1.0 - ssim_map(a, b, cfg.ssim_window))
+    c, _ = _pixel_cue(a, b, cfg)
     return minmax(c, cfg.eps) if normalise else c
 
 
@@ -78,15 +124,23 @@ class DenseFeatures(ABC):
 
 
 class XFeatDense(DenseFeatures):
-    """XFeat's dense 64-d descriptor map (H/8 × W/8), L2-normalised per cell."""
+    """XFeat's dense 64-d descriptor map, L2-normalised per cell: 1/8 of its input, which is
+    the image enlarged by `feature_upsample` (2 → a map at 1/4 of the image resolution)."""
 
     name = "xfeat"
 
     def __init__(self, config: CueConfig):
         fc = FeatureConfig(device=config.device, max_side=config.feature_max_side)
         self.extractor = get_extractor(fc)
+        self.upsample = float(config.feature_upsample)
 
     def __call__(self, image: np.ndarray) -> torch.Tensor:
+        if self.upsample != 1.0:
+            import cv2
+
+            h, w = image.shape[:2]
+            image = cv2.resize(np.ascontiguousarray(image), (round(w * self.upsample), round(h * self.upsample)),
+                               interpolation=cv2.INTER_LINEAR if self.upsample > 1 else cv2.INTER_AREA)
         return self.extractor.dense(image).float().cpu()
 
 
@@ -171,7 +225,7 @@ def get_dense_features(config: CueConfig | None = None) -> DenseFeatures:
     cfg = config or CueConfig()
     if cfg.feature not in DENSE_FEATURES:
         raise InputError(f"unknown feature cue {cfg.feature!r}; choose one of {sorted(DENSE_FEATURES)}")
-    key = (cfg.feature, cfg.device, cfg.feature_max_side, cfg.sam2_model, cfg.sam2_input_size)
+    key = (cfg.feature, cfg.device, cfg.feature_max_side, cfg.feature_upsample, cfg.sam2_model, cfg.sam2_input_size)
     with _LOCK:
         if key not in _CACHE:
             _CACHE[key] = DENSE_FEATURES[cfg.feature](cfg)
@@ -204,23 +258,26 @@ class ChangeCues:
 
 
 def compute_cues(inference, rendered, config: CueConfig | None = None,
-                 features: DenseFeatures | None = None, keep_ssim: bool = False) -> ChangeCues:
-    """C_pix, C_feat and C of a frame against the reference rendered at its pose."""
+                 features: DenseFeatures | None = None, keep_ssim: bool = False,
+                 inference_features: torch.Tensor | None = None) -> ChangeCues:
+    """C_pix, C_feat and C of a frame against the reference rendered at its pose.
+    `inference_features`: the frame's dense map when already computed (the localiser's
+    XFeat pass gives it), else it is extracted here."""
     cfg = config or CueConfig()
     a, b = _to_chw(inference), _to_chw(rendered)
     if a.shape != b.shape:
         raise InputError(f"cues: image {tuple(a.shape[2:])} and render {tuple(b.shape[2:])} differ in size")
     H, W = a.shape[2:]
-    s = ssim_map(a, b, cfg.ssim_window)
-    l1 = (a - b).abs().mean(1)[0]
-    cpix = minmax(cfg.l1_weight * l1 + cfg.dssim_weight * (1.0 - s), cfg.eps)
+    c, s = _pixel_cue(a, b, cfg)
+    cpix = minmax(c, cfg.eps)
     ext = features if features is not None else get_dense_features(cfg)
     if isinstance(ext, NoFeatures) or cfg.feature_weight == 0:
         cfeat = torch.zeros_like(cpix)
     else:
         ia = a[0].permute(1, 2, 0).numpy()
         ib = b[0].permute(1, 2, 0).numpy()
-        fa, fb = ext(ia), ext(ib)
+        fa = ext(ia) if inference_features is None else inference_features.float().cpu()
+        fb = ext(ib)
         cfeat = feature_cue(fa, fb, H, W, ext.valid_fraction(W, H), cfg.eps)
     comb = cpix + cfg.feature_weight * cfeat
     return ChangeCues(cpix, cfeat, comb, s if keep_ssim else None)

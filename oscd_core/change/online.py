@@ -102,6 +102,14 @@ class OnlineDetector:
         self.cues: dict[str, ChangeCues] = {}     # kept when config.keep_cues (baselines need them)
         self.images: dict[str, np.ndarray] = {}   # kept when config.keep_cues
         self._sh_degree = self.gaussians.sh_degree
+        from ..render.numba_backend import numba_available
+
+        backend = self.config.render_backend
+        self._use_numba = backend == "numba" or (backend == "auto" and numba_available())
+        # the localiser's XFeat pass gives the frame's dense map when the cue uses the same one
+        c, p = self.config.cues, self.config.pose
+        self._reuse_dense = (c.feature == "xfeat" and c.feature_upsample == 1.0
+                             and c.feature_max_side == p.query_max_side and c.feature_weight != 0)
 
     @property
     def localiser(self):
@@ -114,14 +122,23 @@ class OnlineDetector:
         return self._localiser
 
     # -- one frame -----------------------------------------------------------------------
-    def render_reference(self, camera: Camera) -> tuple[np.ndarray, BlendWeights]:
-        """R_ref at `camera`: the RGB render (H×W×3, black background) and the blending
-        weights of the same forward pass (un-truncated)."""
-        bw = blend_weights(self.gaussians, camera, min_weight=0.0)
+    def render_reference(self, camera: Camera, min_weight: float = 0.0) -> tuple[np.ndarray, ChangeView]:
+        """R_ref at `camera` in one forward pass: the RGB render (H×W×3, black background)
+        and the fusion record of the view (W_view and Wᵀ_view as CSR, weights below
+        `min_weight` dropped; no cue yet)."""
         center = torch.as_tensor(camera.center, dtype=self.gaussians.means.dtype)
         colors = self.gaussians.colors(center, self._sh_degree)
+        if self._use_numba:
+            from ..render.numba_backend import render_with_weights
+
+            rgb, csr = render_with_weights(self.gaussians, camera, colors, min_weight)
+            return rgb.clamp(0, 1).numpy(), ChangeView.from_csr("", camera, torch.zeros(0), csr)
+        bw = blend_weights(self.gaussians, camera, min_weight=0.0, backend="torch")
         rgb = bw.render(colors).clamp(0, 1).numpy()
-        return rgb, bw
+        if min_weight > 0:
+            keep = bw.weight >= min_weight
+            bw = BlendWeights(bw.pixel[keep], bw.gaussian[keep], bw.weight[keep], bw.height, bw.width, bw.n_gaussians)
+        return rgb, ChangeView.from_weights("", camera, torch.zeros(0), bw)
 
     def process(self, frame: Frame, camera: Camera | None = None, n_iter: int | None = None) -> FrameResult:
         """Detect changes in one frame. `camera`: a known pose (skips localisation)."""
@@ -147,30 +164,30 @@ class OnlineDetector:
         if camera is not None:
             cam = camera if (camera.width, camera.height) == (intr.width, intr.height) else \
                 camera.resized(intr.width, intr.height)
-            inliers = 0
+            inliers, dense = 0, None
         else:
-            pr = self.localiser.localise(image, intr)
+            from ..pose import Localiser
+
+            reuse = self._reuse_dense and isinstance(self.localiser, Localiser)   # a plug-in may not offer it
+            pr = self.localiser.localise(image, intr, with_dense=True) if reuse else self.localiser.localise(image, intr)
             t.update({k: float(v) for k, v in pr.timings_ms.items() if k in t})
             if not pr.ok:
                 log.info("frame %s unlocalised: %s", frame.name, pr.reason)
                 r = FrameResult(frame.name, "unlocalised", reason=pr.reason, timings_ms=t, inliers=pr.inliers)
                 self.results.append(r)
                 return r
-            cam, inliers = pr.camera, pr.inliers
+            cam, inliers, dense = pr.camera, pr.inliers, getattr(pr, "dense", None)
             if (cam.width, cam.height) != (intr.width, intr.height):
                 cam = cam.resized(intr.width, intr.height)
 
         # 2. render + blending weights (one forward pass)
         t0 = time.perf_counter()
-        rendered, bw = self.render_reference(cam)
-        if cfg.fusion.min_weight > 0:
-            keep = bw.weight >= cfg.fusion.min_weight
-            bw = BlendWeights(bw.pixel[keep], bw.gaussian[keep], bw.weight[keep], bw.height, bw.width, bw.n_gaussians)
-        view = ChangeView.from_weights(frame.name, cam, torch.zeros(0), bw)   # W_view, Wᵀ_view as CSR
+        rendered, view = self.render_reference(cam, cfg.fusion.min_weight)
+        view.name = frame.name
         view.matrices()
         t1 = time.perf_counter()
         # 3. cues
-        cues = compute_cues(image, rendered, cfg.cues, self.features, keep_ssim=cfg.keep_cues)
+        cues = compute_cues(image, rendered, cfg.cues, self.features, keep_ssim=cfg.keep_cues, inference_features=dense)
         view.cue = cues.combined.reshape(-1).float().contiguous()
         t2 = time.perf_counter()
         # 4. fusion

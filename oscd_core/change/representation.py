@@ -93,6 +93,14 @@ class ChangeView:
         return cls(name, camera, cue.reshape(-1).float().contiguous(), crow.int(), g.int(), w.contiguous(),
                    crow_t.int(), pix[ot].int(), w[ot].contiguous(), N)
 
+    @classmethod
+    def from_csr(cls, name: str, camera: Camera, cue: torch.Tensor, csr) -> "ChangeView":
+        """From W_view already in CSR form (`numba_backend.WeightsCSR`); Wᵀ by a counting sort."""
+        crow_t, col_t, val_t = csr.transpose()
+        t = torch.from_numpy
+        return cls(name, camera, cue.reshape(-1).float().contiguous(), t(csr.crow).int(), t(csr.col), t(csr.val),
+                   t(crow_t).int(), t(col_t), t(val_t), csr.n_gaussians)
+
     def matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
         """(W, Wᵀ) as torch sparse CSR tensors (built once, not pickled)."""
         if self._W is None:
