@@ -327,6 +327,15 @@ def test_end_to_end_tiny_site_beats_pairwise(tiny_sites):
     refined = evaluate_masks(det.refine(800), gt)
     assert online["f1"] > pairwise["f1"], (online["f1"], pairwise["f1"])
     assert refined["f1"] > pairwise["f1"], (refined["f1"], pairwise["f1"])
+    # the other two baselines run on the same poses and cues and give a mask per localised frame
+    from oscd_core.change.baselines import mv3dcd_masks, nearest_masks
+
+    ok = {r.name: r.camera for r in res if r.ok}
+    mv = mv3dcd_masks(det.gaussians, det.state.views, det.cues, cfg, images=det.images, renders=det.renders)
+    near = nearest_masks(det.images, ok, ref.cameras, ref.images, cfg)
+    for masks in (mv, near):
+        assert set(masks) == set(ok) and all(m.shape == gt[n].shape and m.dtype == bool for n, m in masks.items())
+        assert 0 <= evaluate_masks(masks, gt)["f1"] <= 1
     pytest.tiny_changed_fraction = float(np.mean([m.mean() for m in det.masks().values()]))
 
 

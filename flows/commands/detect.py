@@ -187,7 +187,8 @@ def bench_scene(scene: Path, cache: Path, preset: str, train_preset: str, refine
     out["offline_s"] = time.perf_counter() - t0
     cams = {r.name: r.camera for r in ok}
     out["baselines"] = {
-        "mv3dcd": _scores(baselines.mv3dcd_masks(det.gaussians, state0.views, det.cues, cfg), gt),
+        "mv3dcd": _scores(baselines.mv3dcd_masks(det.gaussians, state0.views, det.cues, cfg, images=det.images,
+                                                 renders=det.renders), gt),
         "pairwise": _scores(baselines.pairwise_masks(det.cues, cfg.baselines), gt),
         "nearest": _scores(baselines.nearest_masks(det.images, cams, ref.cameras, ref.images, cfg), gt),
     }

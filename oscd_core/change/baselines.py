@@ -35,25 +35,40 @@ def pairwise_masks(cues: dict[str, ChangeCues], config: BaselineConfig | None = 
     return {n: (c.combined > thr).numpy() for n, c in cues.items()}
 
 
-def mv3dcd_binary(cue: ChangeCues, config: BaselineConfig | None = None) -> np.ndarray:
-    """MV3DCD's per-view binary mask: (SSIM < t_s) ∧ (C_feat > t_f)."""
+def mv3dcd_binary(cue: ChangeCues, config: BaselineConfig | None = None, ssim=None) -> np.ndarray:
+    """MV3DCD's per-view binary mask: (SSIM < t_s) ∧ (C_feat > t_f). `ssim`: the SSIM map
+    when the cues were computed without it."""
     cfg = config or BaselineConfig()
-    if cue.ssim is None:
-        raise ValueError("mv3dcd needs the SSIM map: compute cues with keep_ssim=True (config.keep_cues)")
-    structure = cue.ssim < cfg.mv3dcd_ssim_threshold
+    ssim = cue.ssim if ssim is None else ssim
+    if ssim is None:
+        raise ValueError("mv3dcd needs the SSIM map: compute cues with keep_ssim=True, or pass the images")
+    structure = ssim < cfg.mv3dcd_ssim_threshold
     feature = cue.feature > cfg.mv3dcd_feature_threshold
     return (structure & feature).numpy()
 
 
 def mv3dcd_masks(geometry: Gaussians, views: list[ChangeView], cues: dict[str, ChangeCues],
-                 config: ChangeConfig | str | None = None, seed: int = 0) -> dict[str, np.ndarray]:
-    """Fit one value per Gaussian to the MV3DCD binary masks of all views, render, threshold."""
+                 config: ChangeConfig | str | None = None, seed: int = 0,
+                 images: dict[str, np.ndarray] | None = None, renders: dict[str, np.ndarray] | None = None
+                 ) -> dict[str, np.ndarray]:
+    """Fit one value per Gaussian to the MV3DCD binary masks of all views, render, threshold.
+    `images`/`renders` (frames and R_ref at their poses) give the SSIM maps when the cues
+    do not carry them."""
+    from .cues import _to_chw, ssim_map
+
     cfg = resolve_config(config)
     b = cfg.baselines
     fc = cfg.fusion.model_copy(update={"lr": b.mv3dcd_lr})
     st = ChangeState.create(geometry, fc)
     st.views = list(views)
-    targets = [torch.from_numpy(mv3dcd_binary(cues[v.name], b).reshape(-1).astype(np.float32)) for v in views]
+
+    def ssim_of(name: str):
+        if cues[name].ssim is not None or images is None or renders is None:
+            return None
+        return ssim_map(_to_chw(images[name]), _to_chw(renders[name]), cfg.cues.ssim_window)
+
+    targets = [torch.from_numpy(mv3dcd_binary(cues[v.name], b, ssim_of(v.name)).reshape(-1).astype(np.float32))
+               for v in views]
     rng = np.random.default_rng(seed)
     for _ in tqdm(range(b.mv3dcd_steps if views else 0), desc="mv3dcd fit", leave=False, disable=None):
         i = int(rng.integers(0, len(views)))

@@ -81,9 +81,10 @@ def chromaticity_difference(a: torch.Tensor, b: torch.Tensor, window: int = 11, 
     return kornia.filters.filter2d((ca - cb).abs(), k, border_type="reflect").sum(1)[0]
 
 
-def _pixel_cue(a: torch.Tensor, b: torch.Tensor, cfg: CueConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """(C_pix before normalisation, SSIM map) of two 1×3×H×W images."""
-    s = ssim_map(a, b, cfg.ssim_window)
+def _pixel_cue(a: torch.Tensor, b: torch.Tensor, cfg: CueConfig, want_ssim: bool = True
+               ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(C_pix before normalisation, SSIM map or None) of two 1×3×H×W images."""
+    s = ssim_map(a, b, cfg.ssim_window) if want_ssim or cfg.pixel_cue == "l1_dssim" else None
     if cfg.pixel_cue in ("structure", "invariant"):
         c = (1.0 - structure_map(a, b, cfg.ssim_window, cfg.ssim_sigma)).clamp_min(0)
         if cfg.pixel_cue == "invariant":
@@ -101,7 +102,7 @@ def pixel_cue(inference, rendered, config: CueConfig | None = None, normalise: b
     a, b = _to_chw(inference), _to_chw(rendered)
     if a.shape != b.shape:
         raise InputError(f"pixel cue: image {tuple(a.shape[2:])} and render {tuple(b.shape[2:])} differ in size")
-    c, _ = _pixel_cue(a, b, cfg)
+    c, _ = _pixel_cue(a, b, cfg, want_ssim=False)
     return minmax(c, cfg.eps) if normalise else c
 
 
@@ -268,7 +269,7 @@ def compute_cues(inference, rendered, config: CueConfig | None = None,
     if a.shape != b.shape:
         raise InputError(f"cues: image {tuple(a.shape[2:])} and render {tuple(b.shape[2:])} differ in size")
     H, W = a.shape[2:]
-    c, s = _pixel_cue(a, b, cfg)
+    c, s = _pixel_cue(a, b, cfg, want_ssim=keep_ssim)
     cpix = minmax(c, cfg.eps)
     ext = features if features is not None else get_dense_features(cfg)
     if isinstance(ext, NoFeatures) or cfg.feature_weight == 0:

@@ -101,6 +101,7 @@ class OnlineDetector:
         self.results: list[FrameResult] = []
         self.cues: dict[str, ChangeCues] = {}     # kept when config.keep_cues (baselines need them)
         self.images: dict[str, np.ndarray] = {}   # kept when config.keep_cues
+        self.renders: dict[str, np.ndarray] = {}  # R_ref at each frame's pose, kept when config.keep_cues
         self._sh_degree = self.gaussians.sh_degree
         from ..render.numba_backend import numba_available
 
@@ -187,7 +188,7 @@ class OnlineDetector:
         view.matrices()
         t1 = time.perf_counter()
         # 3. cues
-        cues = compute_cues(image, rendered, cfg.cues, self.features, keep_ssim=cfg.keep_cues, inference_features=dense)
+        cues = compute_cues(image, rendered, cfg.cues, self.features, inference_features=dense)
         view.cue = cues.combined.reshape(-1).float().contiguous()
         t2 = time.perf_counter()
         # 4. fusion
@@ -201,6 +202,7 @@ class OnlineDetector:
         if cfg.keep_cues:
             self.cues[frame.name] = cues
             self.images[frame.name] = image
+            self.renders[frame.name] = rendered
         r = FrameResult(frame.name, "ok", cam, mask, cues.numpy() if cfg.keep_cues else None, t, inliers=inliers)
         self.results.append(r)
         return r
