@@ -51,20 +51,22 @@ def ssim_map(a: torch.Tensor, b: torch.Tensor, window: int = 11) -> torch.Tensor
     return kornia.metrics.ssim(a, b, window, max_val=1.0, padding="same").mean(1)[0]
 
 
+def _blur(x: torch.Tensor, window: int, sigma: float) -> torch.Tensor:
+    """Separable Gaussian window (reflect borders) over every channel of a 1×C×H×W tensor."""
+    import kornia
+
+    return kornia.filters.gaussian_blur2d(x, (window, window), (sigma, sigma), border_type="reflect")
+
+
 def structure_map(a: torch.Tensor, b: torch.Tensor, window: int = 11, sigma: float = 1.5) -> torch.Tensor:
     """SSIM's structure term s = (σ_ab + C₃)/(σ_a σ_b + C₃), C₃ = (0.03)²/2, per pixel (mean over
     channels) with the same Gaussian window: a local gain (shadow, exposure) leaves it at 1."""
-    import kornia
-
-    k = kornia.filters.get_gaussian_kernel2d((window, window), (sigma, sigma))
-
-    def blur(x):
-        return kornia.filters.filter2d(x, k, border_type="reflect")
-
-    ma, mb = blur(a), blur(b)
-    va = (blur(a * a) - ma * ma).clamp_min(0)
-    vb = (blur(b * b) - mb * mb).clamp_min(0)
-    cab = blur(a * b) - ma * mb
+    C = a.shape[1]
+    m = _blur(torch.cat([a, b, a * a, b * b, a * b], 1), window, sigma)   # one separable pass
+    ma, mb, saa, sbb, sab = m.split(C, 1)
+    va = (saa - ma * ma).clamp_min(0)
+    vb = (sbb - mb * mb).clamp_min(0)
+    cab = sab - ma * mb
     c3 = 0.5 * 0.03 ** 2
     return ((cab + c3) / (torch.sqrt(va * vb) + c3)).mean(1)[0]
 
@@ -73,12 +75,9 @@ def chromaticity_difference(a: torch.Tensor, b: torch.Tensor, window: int = 11, 
                             eps: float = 0.05) -> torch.Tensor:
     """Σ_c |a_c/Σa − b_c/Σb| (H×W), averaged over the Gaussian window: a change of colour, not of
     brightness (a shadow or exposure change scales all channels alike). `eps` damps dark pixels."""
-    import kornia
-
-    k = kornia.filters.get_gaussian_kernel2d((window, window), (sigma, sigma))
     ca = a / (a.sum(1, keepdim=True) + eps)
     cb = b / (b.sum(1, keepdim=True) + eps)
-    return kornia.filters.filter2d((ca - cb).abs(), k, border_type="reflect").sum(1)[0]
+    return _blur((ca - cb).abs(), window, sigma).sum(1)[0]
 
 
 def _pixel_cue(a: torch.Tensor, b: torch.Tensor, cfg: CueConfig, want_ssim: bool = True
