@@ -106,6 +106,19 @@ def test_sparse_path_matches_autograd_rasteriser(wall_state):
     assert masks["sparse"].any()
 
 
+def test_online_render_backends_give_the_same_views(wall_state):
+    g, cams, _ = wall_state
+    cfg = ChangeConfig.preset("cpu")
+    a = OnlineDetector(g, None, cfg.model_copy(update={"render_backend": "numba"}))
+    b = OnlineDetector(g, None, cfg.model_copy(update={"render_backend": "torch"}))
+    for cam in cams:
+        (ra, va), (rb, vb) = a.render_reference(cam, 1e-3), b.render_reference(cam, 1e-3)
+        assert np.abs(ra - rb).max() <= 1e-5 and va.nnz == vb.nnz > 1000
+        for k in ("crow", "col", "crow_t", "col_t"):
+            assert torch.equal(getattr(va, k).long(), getattr(vb, k).long()), k
+        assert (va.val - vb.val).abs().max() <= 1e-6 and (va.val_t - vb.val_t).abs().max() <= 1e-6
+
+
 def test_regulariser_prevents_all_changed(wall_state):
     g, cams, cues = wall_state
     covered = np.stack([(v.render(torch.ones(len(g))) > 0.5).reshape(H, W).numpy()
