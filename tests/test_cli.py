@@ -141,6 +141,21 @@ def test_read_command_errors(store, tmp_path, capsys):
     assert_user_error(code, err, "no completed round 3")
 
 
+def test_cue_option_errors_and_overrides(tmp_path, capsys):
+    from flows.commands.detect import _config
+
+    code, _, err = oscd("bench", "detect", "--json", str(tmp_path / "b.json"), "--cue", "bogus=1", capsys=capsys)
+    assert_user_error(code, err, "unknown setting")
+    code, _, err = oscd("bench", "detect", "--json", str(tmp_path / "b.json"), "--cue", "pixel_cue=rainbow",
+                        capsys=capsys)
+    assert_user_error(code, err, "pixel_cue")
+    code, _, err = oscd("bench", "detect", "--json", str(tmp_path / "b.json"), "--cue", "pixel_cue", capsys=capsys)
+    assert_user_error(code, err, "KEY=VALUE")
+    assert not (tmp_path / "b.json").exists()
+    cfg = _config("cpu", None, None, cue={"pixel_cue": "l1_dssim", "feature_upsample": "1"})
+    assert cfg.cues.pixel_cue == "l1_dssim" and cfg.cues.feature_upsample == 1.0
+
+
 def test_user_error_in_a_fresh_process_has_no_traceback(tmp_path):
     env = {**os.environ, "OSCD_STORE": str(tmp_path / "campaign")}
     p = subprocess.run([sys.executable, "-m", "flows.cli", "history", "nowhere"], cwd=REPO, env=env,

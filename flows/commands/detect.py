@@ -42,14 +42,38 @@ def _scores(pred, gt) -> dict:
     return {k: s[k] for k in ("miou", "f1", "pooled_iou", "pooled_f1", "n_images", "n_missing")}
 
 
-def _config(preset: str, iters: int | None, feature: str | None, keep_cues: bool = False):
+def parse_cue_options(items: list[str] | None) -> dict:
+    """`--cue KEY=VALUE` options → CueConfig overrides (validated by `_config`)."""
+    out = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise InputError(f"--cue {item!r}: expected KEY=VALUE, e.g. --cue pixel_cue=l1_dssim")
+        out[key.strip()] = value.strip()
+    return out
+
+
+def _config(preset: str, iters: int | None, feature: str | None, keep_cues: bool = False, cue: dict | None = None):
+    from pydantic import ValidationError
+
     from oscd_core.change import ChangeConfig
+    from oscd_core.change.config import CueConfig
 
     cfg = ChangeConfig.preset(preset)
     if iters is not None:
         cfg = cfg.with_fusion(n_iter=iters)
+    over = dict(cue or {})
     if feature is not None:
-        cfg = cfg.model_copy(update={"cues": cfg.cues.model_copy(update={"feature": feature})})
+        over["feature"] = feature
+    if over:
+        unknown = sorted(set(over) - set(CueConfig.model_fields))
+        if unknown:
+            raise InputError(f"--cue: unknown setting(s) {unknown}; choose from {sorted(CueConfig.model_fields)}")
+        try:
+            cues = CueConfig.model_validate({**cfg.cues.model_dump(), **over})
+        except ValidationError as exc:
+            raise InputError(f"--cue: {exc.errors()[0]['loc'][0]}: {exc.errors()[0]['msg']}") from None
+        cfg = cfg.model_copy(update={"cues": cues})
     if keep_cues:
         cfg = cfg.model_copy(update={"keep_cues": True})
     return cfg
@@ -69,14 +93,14 @@ def train_config(preset: str, iterations: int | None = None):
 def run_detect(scene: Path, out: Path, preset: str = "cpu", iters: int | None = None, feature: str | None = None,
                colmap: Path | None = None, reference_ply: Path | None = None, train_preset: str | None = None,
                gt_poses: bool = False, refine_steps: int | None = None, train_iters: int | None = None,
-               init_scale: float | None = None) -> dict:
+               init_scale: float | None = None, cue: dict | None = None) -> dict:
     """The body of `oscd detect` (a plain function the flows can call)."""
     from oscd_core.change import OnlineDetector, SceneLayout, build_reference, detect_online, frames_from_folder
     from oscd_core.change.scene import inference_camera, load_gt_masks
 
     layout = SceneLayout.from_dir(scene, colmap, use_gt_poses=gt_poses)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = _config(preset, iters, feature)
+    cfg = _config(preset, iters, feature, cue=cue)
     t0 = time.perf_counter()
     ref, index = build_reference(layout, out / "cache", preset, reference_ply,
                                  train_config(train_preset or preset, train_iters), cfg.pose, init_scale=init_scale)
@@ -147,7 +171,7 @@ def _time_fusion(state, n_steps: int, backend: str) -> tuple[float, float, float
 
 def bench_scene(scene: Path, cache: Path, preset: str, train_preset: str, refine_steps: int, offline_steps: int,
                 speed_steps: int, feature: str | None, train_iters: int | None = None,
-                init_scale: float | None = None) -> dict:
+                init_scale: float | None = None, cue: dict | None = None) -> dict:
     from oscd_core.change import OnlineDetector, SceneLayout, baselines, build_reference, frames_from_folder
     from oscd_core.change.fusion import optimise
     from oscd_core.change.online import MODULES, replay_online
@@ -156,7 +180,7 @@ def bench_scene(scene: Path, cache: Path, preset: str, train_preset: str, refine
     from oscd_core.metrics import timing_summary
 
     layout = SceneLayout.from_dir(scene, use_gt_poses=True)
-    cfg = _config(preset, 16, feature, keep_cues=True)
+    cfg = _config(preset, 16, feature, keep_cues=True, cue=cue)
     t0 = time.perf_counter()
     ref, index = build_reference(layout, cache / scene.name, preset, None, train_config(train_preset, train_iters),
                                  cfg.pose, init_scale=init_scale)
@@ -265,10 +289,12 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         train_preset: Optional[str] = typer.Option(None, "--train-preset", help="3DGS training preset (default: --preset)"),
         train_iters: Optional[int] = typer.Option(None, "--train-iters", help="shorter 3DGS schedule (iterations)"),
         init_scale: Optional[float] = typer.Option(None, "--init-scale", help="initial Gaussian size factor (e.g. 0.5)"),
+        cue: Optional[list[str]] = typer.Option(None, "--cue", help="cue setting KEY=VALUE (repeatable), e.g. "
+                                                "pixel_cue=l1_dssim, feature_upsample=1"),
     ) -> None:
         """Online change detection on one scene; writes masks, poses, timings (and an evaluation)."""
         s = run_detect(scene, out, preset, iters, feature, colmap, reference_ply, train_preset, gt_poses, refine_steps,
-                       train_iters, init_scale)
+                       train_iters, init_scale, parse_cue_options(cue))
         t = s["timings"]
         typer.echo(f"{t['localised']}/{t['frames']} frames localised, {t['fps']:.2f} fps online; masks in {out}")
         for k, v in s.get("evaluation", {}).items():
@@ -290,8 +316,11 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         train_iters: Optional[int] = typer.Option(None, "--train-iters", help="shorter 3DGS schedule (iterations)"),
         init_scale: Optional[float] = typer.Option(None, "--init-scale", help="initial Gaussian size factor"),
         resume: bool = typer.Option(False, "--resume", help="keep the scenes already in --json, run the others"),
+        cue: Optional[list[str]] = typer.Option(None, "--cue", help="cue setting KEY=VALUE (repeatable)"),
     ) -> None:
         """Online / refined / offline / baselines on the dev suite: table + JSON."""
+        cue_over = parse_cue_options(cue)
+        _config(preset, 16, feature, cue=cue_over)   # a bad --cue fails before any scene runs
         if scene:
             scenes = list(scene)
         elif suite == "dev":
@@ -310,19 +339,21 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         for sc in scenes:
             typer.echo(f"scene {sc.name} ...", err=True)
             rows.append(bench_scene(sc, cache, preset, train_preset or preset, refine_steps, offline_steps,
-                                    speed_steps, feature, train_iters, init_scale))
-            _write_bench(json_path, rows, preset, train_preset, refine_steps, offline_steps, train_iters, init_scale)
+                                    speed_steps, feature, train_iters, init_scale, cue_over))
+            _write_bench(json_path, rows, preset, train_preset, refine_steps, offline_steps, train_iters, init_scale,
+                         cue_over)
         if not scenes:
-            _write_bench(json_path, rows, preset, train_preset, refine_steps, offline_steps, train_iters, init_scale)
+            _write_bench(json_path, rows, preset, train_preset, refine_steps, offline_steps, train_iters, init_scale,
+                         cue_over)
         print_table(rows, _mean(rows))
 
 
 def _write_bench(json_path: Path, rows: list[dict], preset, train_preset, refine_steps, offline_steps, train_iters,
-                 init_scale) -> None:
+                 init_scale, cue: dict | None = None) -> None:
     mean = _mean(rows)
     settings = {"preset": preset, "train_preset": train_preset or preset, "refine_steps": refine_steps,
                 "offline_steps": offline_steps, "train_iters": train_iters, "init_scale": init_scale,
-                "n_scenes": len(rows)}
+                "cue_overrides": cue or {}, "n_scenes": len(rows)}
     doc = {"scenes": {r["scene"]: r for r in rows}, "mean": mean,
            **{k: mean[k] for k in ("fps", "breakdown_ms", "fusion_speedup", "sweep")}, "settings": settings}
     json_path.parent.mkdir(parents=True, exist_ok=True)
