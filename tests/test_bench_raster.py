@@ -17,10 +17,11 @@ def test_bench_raster_writes_rows(tmp_path):
     assert res.exit_code == 0, res.output
     data = json.loads(out.read_text())
     rows = data["rows"]
-    assert {r["backend"] for r in rows} == {"torch", "tiles"}
+    assert {r["backend"] for r in rows} == {"torch", "numba", "tiles"}
     for r in rows:
         assert KEYS <= set(r) and r["pairs"] > 0 and r["forward_backward_ms"] >= r["forward_ms"] > 0
-    # both backends composite exactly the same pairs
-    assert rows[0]["pairs"] == rows[1]["pairs"]
+    # every backend composites exactly the same pairs
+    assert len({r["pairs"] for r in rows}) == 1
     assert "torch_vs_tiles_forward_backward" in data["speedups"][0]
+    assert "numba_vs_torch_forward_backward" in data["speedups"][1]
     assert "ns/pair" in res.output
