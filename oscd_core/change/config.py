@@ -33,8 +33,8 @@ class CueConfig(BaseModel):
     feature: str = Field("xfeat", description="dense feature plug-in: 'xfeat', 'sam2' or 'none'")
     feature_weight: float = Field(1.0, description="C = C_pix + feature_weight * C_feat (paper: 1)")
     feature_max_side: int = Field(640, description="images are fed to the feature extractor at most this large")
-    feature_upsample: float = Field(2.0, description="frame and render are enlarged by this factor before the "
-                                    "dense extractor (XFeat's map is 1/8 of its input: 2 gives a 1/4-resolution cue)")
+    feature_upsample: float = Field(2.0, description="xfeat: frame and render are enlarged by this factor before "
+                                    "the extractor (XFeat's map is 1/8 of its input: 2 gives a 1/4-resolution cue)")
     sam2_model: str = Field("facebook/sam2.1-hiera-tiny",
                             description="SAM2 weights: a local folder or a HuggingFace id already in the cache")
     sam2_input_size: int = Field(1024, description="square SAM2 input; aspect kept, zero-padded")
