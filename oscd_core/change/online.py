@@ -25,6 +25,7 @@ import torch
 from ..camera import Camera, Frame
 from ..features import load_image
 from ..gaussians import Gaussians
+from ..pose import Localiser
 from ..render import BlendWeights, blend_weights
 from .config import ChangeConfig, resolve_config
 from .cues import ChangeCues, compute_cues, get_dense_features
@@ -117,8 +118,6 @@ class OnlineDetector:
         if self._localiser is None:
             if self.pose_index is None:
                 raise ValueError("OnlineDetector: no pose index given; pass pose_index or known poses")
-            from ..pose import Localiser
-
             self._localiser = Localiser(self.pose_index, self.config.pose)
         return self._localiser
 
@@ -167,8 +166,6 @@ class OnlineDetector:
                 camera.resized(intr.width, intr.height)
             inliers, dense = 0, None
         else:
-            from ..pose import Localiser
-
             reuse = self._reuse_dense and isinstance(self.localiser, Localiser)   # a plug-in may not offer it
             pr = self.localiser.localise(image, intr, with_dense=True) if reuse else self.localiser.localise(image, intr)
             t.update({k: float(v) for k, v in pr.timings_ms.items() if k in t})

@@ -22,7 +22,7 @@ import torch
 
 from ..camera import Camera
 from ..gaussians import Gaussians
-from .projection import ALPHA_MAX, ALPHA_MIN, T_MIN, project, screen_radius
+from .projection import ALPHA_MAX, ALPHA_MIN, T_MIN, Projected, pixel_boxes, project, screen_radius
 from .types import BlendWeights, RenderOutput
 
 TILE = 16
@@ -274,26 +274,17 @@ class _Tiles:
     """Depth order, integer pixel boxes and 16×16 tile lists of one projected view, with
     the geometry rows (mx, my, a, b, c, opacity) as numpy in the projection's dtype."""
 
-    def __init__(self, means2d, conic, opacity, depth, valid, cov2d, width: int, height: int):
+    def __init__(self, proj: Projected, width: int, height: int):
         _require()
         numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
         with torch.no_grad():
-            o = opacity.clamp_min(ALPHA_MIN)
-            r2 = 2.0 * torch.log(o / ALPHA_MIN)
-            ex = torch.sqrt(r2 * cov2d[:, 0].clamp_min(0))
-            ey = torch.sqrt(r2 * cov2d[:, 2].clamp_min(0))
-            mx, my = means2d[:, 0], means2d[:, 1]
-            x0 = torch.ceil(mx - ex - 0.5).clamp_min(0)
-            x1 = torch.floor(mx + ex - 0.5).clamp_max(width - 1)
-            y0 = torch.ceil(my - ey - 0.5).clamp_min(0)
-            y1 = torch.floor(my + ey - 0.5).clamp_max(height - 1)
-            finite = torch.isfinite(x0) & torch.isfinite(x1) & torch.isfinite(y0) & torch.isfinite(y1)
-            ok = valid & finite & (x1 >= x0) & (y1 >= y0)
+            x0, x1, y0, y1, ok = pixel_boxes(proj, width, height)
             idx = torch.nonzero(ok).squeeze(1)
-            order = idx[torch.argsort(depth[idx], stable=True)].to(torch.int32).cpu().numpy()
+            order = idx[torch.argsort(proj.depth.detach()[idx], stable=True)].to(torch.int32).cpu().numpy()
             self.boxes = tuple(torch.where(ok, v, torch.zeros_like(v)).to(torch.int32).cpu().numpy()
                                for v in (x0, x1, y0, y1))
-            self.geom = torch.cat([means2d, conic, opacity[:, None]], 1).cpu().contiguous().numpy()
+            self.geom = torch.cat([proj.means2d, proj.conic, proj.opacity[:, None]], 1).detach().cpu() \
+                .contiguous().numpy()
         dt = self.geom.dtype
         self.width, self.height = width, height
         self.tiles_x = -(-width // TILE)
@@ -339,8 +330,8 @@ class _Composite(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, means2d, conic, opacity, color, depth, valid, cov2d, width, height):
-        tiles = _Tiles(means2d.detach(), conic.detach(), opacity.detach(), depth.detach(), valid, cov2d.detach(),
-                       width, height)
+        tiles = _Tiles(Projected(means2d.detach(), depth.detach(), conic.detach(), cov2d.detach(), opacity.detach(),
+                                 color.detach(), valid), width, height)
         col = color.detach().cpu().contiguous().numpy()
         dep = depth.detach().cpu().contiguous().numpy()
         out_c, out_a, out_d, t_final, last, visible, n_pairs, _ = tiles.forward(col, dep)
@@ -392,7 +383,7 @@ def render_with_weights(gaussians: Gaussians, camera: Camera, colors: torch.Tens
     with torch.no_grad():
         proj = project(gaussians, camera, 0, colors, near)
         W, H = camera.width, camera.height
-        tiles = _Tiles(proj.means2d, proj.conic, proj.opacity, proj.depth, proj.valid, proj.cov2d, W, H)
+        tiles = _Tiles(proj, W, H)
         col, *_, (crow, g, w) = tiles.forward(proj.color.float().contiguous().numpy(),
                                               proj.depth.float().contiguous().numpy(), min_weight, True)
     return (torch.from_numpy(col.astype(np.float32)).reshape(H, W, -1),

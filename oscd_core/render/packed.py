@@ -15,7 +15,7 @@ import torch
 
 from ..camera import Camera
 from ..gaussians import Gaussians
-from .projection import ALPHA_MAX, ALPHA_MIN, LOG_T_MIN, Projected, pixel_extent, project, screen_radius
+from .projection import ALPHA_MAX, ALPHA_MIN, LOG_T_MIN, Projected, pixel_boxes, project, screen_radius
 from .types import BlendWeights, RenderOutput
 
 # Candidate pairs are enumerated in chunks of Gaussians so that memory stays bounded.
@@ -43,14 +43,7 @@ def _candidate_pairs(proj: Projected, width: int, height: int) -> tuple[torch.Te
     """(gaussian, pixel) pairs with alpha ≥ 1/255, sorted by pixel then depth (no grad)."""
     device = proj.means2d.device
     with torch.no_grad():
-        ex, ey = pixel_extent(proj)
-        mx, my = proj.means2d[:, 0], proj.means2d[:, 1]
-        x0 = torch.ceil(mx - ex - 0.5).clamp_min(0)
-        x1 = torch.floor(mx + ex - 0.5).clamp_max(width - 1)
-        y0 = torch.ceil(my - ey - 0.5).clamp_min(0)
-        y1 = torch.floor(my + ey - 0.5).clamp_max(height - 1)
-        finite = torch.isfinite(x0) & torch.isfinite(x1) & torch.isfinite(y0) & torch.isfinite(y1)
-        ok = proj.valid & finite & (x1 >= x0) & (y1 >= y0)
+        x0, x1, y0, y1, ok = pixel_boxes(proj, width, height)
         order = torch.nonzero(ok).squeeze(1)
         order = order[torch.argsort(proj.depth[order].detach(), stable=True)]
         geom = _geometry(proj).detach()

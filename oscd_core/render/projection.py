@@ -94,6 +94,21 @@ def pixel_extent(proj: Projected) -> tuple[torch.Tensor, torch.Tensor]:
     return ex, ey
 
 
+def pixel_boxes(proj: Projected, width: int, height: int):
+    """Integer pixel box (x0, x1, y0, y1, inclusive, as floats) outside which a Gaussian's alpha
+    stays below 1/255, clipped to the image; `ok` marks valid Gaussians with a non-empty box."""
+    with torch.no_grad():
+        ex, ey = pixel_extent(proj)
+        mx, my = proj.means2d[:, 0].detach(), proj.means2d[:, 1].detach()
+        x0 = torch.ceil(mx - ex - 0.5).clamp_min(0)
+        x1 = torch.floor(mx + ex - 0.5).clamp_max(width - 1)
+        y0 = torch.ceil(my - ey - 0.5).clamp_min(0)
+        y1 = torch.floor(my + ey - 0.5).clamp_max(height - 1)
+        finite = torch.isfinite(x0) & torch.isfinite(x1) & torch.isfinite(y0) & torch.isfinite(y1)
+        ok = proj.valid & finite & (x1 >= x0) & (y1 >= y0)
+    return x0, x1, y0, y1, ok
+
+
 def screen_radius(proj: Projected) -> torch.Tensor:
     """3σ radius in pixels of the major axis (what density control prunes on)."""
     with torch.no_grad():
