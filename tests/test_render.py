@@ -2,6 +2,7 @@
 
 from dataclasses import replace
 
+import numpy as np
 import pytest
 import torch
 
@@ -150,3 +151,21 @@ def test_numba_csr_weights_and_transpose():
                                  torch.from_numpy(val_t), (len(g), 30 * 40)).to_dense()
     assert torch.equal(WT, W.T)
     assert ((W @ colors).reshape(30, 40, 3) - ref.color).abs().max() <= 1e-5
+
+
+def test_numba_csr_transpose_is_the_same_for_any_number_of_row_blocks():
+    from oscd_core.render.numba_backend import _csr_transpose
+
+    rng = np.random.default_rng(3)
+    P, N = 700, 260
+    dense = (rng.random((P, N)) < 0.04) * rng.random((P, N)).astype(np.float32)
+    dense[100:180] = 0.0                                        # empty rows
+    dense[:, 50] = 0.0                                          # an empty column
+    W = torch.from_numpy(dense.astype(np.float32)).to_sparse_csr()
+    crow, col, val = W.crow_indices().numpy(), W.col_indices().numpy().astype(np.int32), W.values().numpy()
+    ref = torch.from_numpy(dense.T.copy().astype(np.float32)).to_sparse_csr()
+    for blocks in (1, 2, 3, 7):
+        crow_t, col_t, val_t = _csr_transpose(crow.astype(np.int64), col, val, N, blocks)
+        assert np.array_equal(crow_t, ref.crow_indices().numpy()), blocks
+        assert np.array_equal(col_t, ref.col_indices().numpy()), blocks   # rows ascending in every column
+        assert np.array_equal(val_t, ref.values().numpy()), blocks

@@ -84,6 +84,30 @@ if numba is not None:
         ty0 = (t // tiles_x) * TILE
         return tx0, ty0, min(TILE, width - tx0), min(TILE, height - ty0)
 
+    @njit(cache=True, inline="always")
+    def _span_terms(a, b, c, op, k1):
+        """Per-Gaussian terms of `_row_span` (float64): usable, 2·ln(op/k1), b² − ac, 1/a."""
+        a, b, c = np.float64(a), np.float64(b), np.float64(c)
+        if a <= 0.0:
+            return False, 0.0, 0.0, 0.0
+        return True, 2.0 * np.log(np.float64(op) / np.float64(k1)), b * b - a * c, 1.0 / a
+
+    @njit(cache=True, inline="always")
+    def _row_span(span, r2, det, inv_a, a, b, mx, dy, xa, xb):
+        """The columns [xs, xe] ⊆ [xa, xb] of a pixel row (dy from the centre) on the chord of
+        the ellipse a·dx² + 2b·dx·dy + c·dy² ≤ 2·ln(op/k1), where alpha can reach k1 = 1/255,
+        widened by a pixel against rounding: only pixels the exact alpha test rejects are
+        skipped, so results are unchanged. (xa, xb) when `span` is off; empty when xs > xe."""
+        if not span:
+            return xa, xb
+        dy = np.float64(dy)
+        disc = dy * dy * det + np.float64(a) * r2
+        if disc < 0.0:
+            return 1, 0
+        h = np.sqrt(disc) * inv_a
+        base = np.float64(mx) - np.float64(b) * dy * inv_a - 0.5
+        return max(xa, int(np.ceil(base - h)) - 1), min(xb, int(np.floor(base + h)) + 1)
+
     # Arithmetic follows the dtype of `geom` (float32 or float64, for gradcheck): pixel
     # centres come in `centres_x/_y` and constants in `k` = (-0.5, 1/255, 0.99) of that dtype.
 
@@ -108,9 +132,14 @@ if numba is not None:
                 break
             g = lists[j]
             mx, my, a, b, c, op = geom[g, 0], geom[g, 1], geom[g, 2], geom[g, 3], geom[g, 4], geom[g, 5]
+            if op < k[1]:
+                continue                          # alpha ≤ opacity < 1/255 at every pixel
+            span, r2, det, inv_a = _span_terms(a, b, c, op, k[1])
+            xa, xb = max(x0[g], tx0), min(x1[g], tx0 + tw - 1)
             for y in range(max(y0[g], ty0), min(y1[g], ty0 + th - 1) + 1):
                 dy = cy[y] - my
-                for x in range(max(x0[g], tx0), min(x1[g], tx0 + tw - 1) + 1):
+                xs, xe = _row_span(span, r2, det, inv_a, a, b, mx, dy, xa, xb)
+                for x in range(xs, xe + 1):
                     li = (y - ty0) * TILE + (x - tx0)
                     if done[li]:
                         continue
@@ -194,9 +223,14 @@ if numba is not None:
         for j in range(j_end, starts[t] - 1, -1):
             g = lists[j]
             mx, my, a, b, c, op = geom[g, 0], geom[g, 1], geom[g, 2], geom[g, 3], geom[g, 4], geom[g, 5]
+            if op < k[1]:
+                continue
+            span, r2, det, inv_a = _span_terms(a, b, c, op, k[1])
+            xa, xb = max(x0[g], tx0), min(x1[g], tx0 + tw - 1)
             for y in range(max(y0[g], ty0), min(y1[g], ty0 + th - 1) + 1):
                 dy = cy[y] - my
-                for x in range(max(x0[g], tx0), min(x1[g], tx0 + tw - 1) + 1):
+                xs, xe = _row_span(span, r2, det, inv_a, a, b, mx, dy, xa, xb)
+                for x in range(xs, xe + 1):
                     p = y * width + x
                     if j > last[p]:
                         continue
@@ -245,23 +279,46 @@ if numba is not None:
                 acc[g, q] += buf[j, q]
         return acc
 
-    @njit(cache=True)
-    def _csr_transpose(crow, col, val, n_cols):
+    @njit(parallel=True, cache=True)
+    def _csr_transpose(crow, col, val, n_cols, n_chunks):
+        """Counting sort by column in `n_chunks` row blocks: one histogram per block, then
+        every block writes its entries from its own cursors, so the rows of every column
+        stay in increasing order (the same arrays as a serial counting sort)."""
         n_rows = crow.shape[0] - 1
+        nnz = col.shape[0]
+        bounds = np.empty(n_chunks + 1, np.int64)      # row blocks of about equal nnz
+        r = 0
+        for c in range(n_chunks + 1):
+            target = nnz * c // n_chunks
+            while r < n_rows and crow[r] < target:
+                r += 1
+            bounds[c] = r
+        bounds[n_chunks] = n_rows
+        hist = np.zeros((n_chunks, n_cols + 1), np.int64)
+        for c in prange(n_chunks):
+            for q in range(crow[bounds[c]], crow[bounds[c + 1]]):
+                hist[c, col[q] + 1] += 1
         crow_t = np.zeros(n_cols + 1, np.int64)
-        for q in range(col.shape[0]):
-            crow_t[col[q] + 1] += 1
-        for i in range(n_cols):
-            crow_t[i + 1] += crow_t[i]
-        cursor = crow_t[:-1].copy()
-        col_t = np.empty(col.shape[0], np.int32)
-        val_t = np.empty(col.shape[0], val.dtype)
-        for r in range(n_rows):
-            for q in range(crow[r], crow[r + 1]):
-                z = cursor[col[q]]
-                col_t[z] = r
-                val_t[z] = val[q]
-                cursor[col[q]] = z + 1
+        for g in range(n_cols):
+            tot = 0
+            for c in range(n_chunks):
+                tot += hist[c, g + 1]
+            crow_t[g + 1] = crow_t[g] + tot
+        for g in range(n_cols):                        # hist[c, g] := start of block c in column g
+            start = crow_t[g]
+            for c in range(n_chunks):
+                h = hist[c, g + 1]
+                hist[c, g] = start
+                start += h
+        col_t = np.empty(nnz, np.int32)
+        val_t = np.empty(nnz, val.dtype)
+        for c in prange(n_chunks):
+            for rr in range(bounds[c], bounds[c + 1]):
+                for q in range(crow[rr], crow[rr + 1]):
+                    z = hist[c, col[q]]
+                    col_t[z] = rr
+                    val_t[z] = val[q]
+                    hist[c, col[q]] = z + 1
         return crow_t, col_t, val_t
 
 
@@ -412,7 +469,7 @@ def csr_transpose(crow: np.ndarray, col: np.ndarray, val: np.ndarray, n_cols: in
     """(crow_t, col_t, val_t) of the transpose of a CSR matrix with `n_cols` columns."""
     _require()
     return _csr_transpose(np.ascontiguousarray(crow, np.int64), np.ascontiguousarray(col, np.int32),
-                          np.ascontiguousarray(val), int(n_cols))
+                          np.ascontiguousarray(val), int(n_cols), max(1, numba.get_num_threads()))
 
 
 def blend_weights_numba(gaussians: Gaussians, camera: Camera, min_weight: float = 0.0, near: float = 0.01) -> BlendWeights:
