@@ -154,6 +154,23 @@ def test_state_pickles_and_continues(wall_state):
     assert all(np.array_equal(a, b) for a, b in zip(st.masks().values(), st2.masks().values()))
 
 
+def test_fused_cue_mask_rule_averages_the_change_map_with_the_frame_cue(wall_state):
+    g, cams, cues = wall_state
+    st = _state(g, cams, cues, min_weight=1e-3)
+    fusion.optimise(st, 60)
+    for i, v in enumerate(st.views):
+        m = st.change_map(i).numpy()
+        C = v.cue.reshape(H, W).numpy()
+        assert np.array_equal(st.mask(i), m > 0.5)                       # the method's rule is the default
+        fc = st.mask(i, "fused_cue")
+        assert np.array_equal(fc, 0.5 * (m + 0.5 * C) > 0.5)
+        assert fc[cues[i][1]].mean() > 0.9 and fc[~cues[i][1]].mean() < 0.05   # the square, little else
+    assert all(np.array_equal(a, b) for a, b in zip(st.masks("fused_cue").values(),
+                                                     [st.mask(i, "fused_cue") for i in range(len(st.views))]))
+    with pytest.raises(ValueError, match="mask rule"):
+        st.mask(0, "vote")
+
+
 # ---------------------------------------------------------------------------------------
 # cues and plug-ins
 # ---------------------------------------------------------------------------------------
@@ -181,7 +198,7 @@ def test_cues_normalised_and_localised():
     assert fc.shape == (48, 64) and float(fc.max()) == pytest.approx(1.0, abs=1e-6) and float(fc[0, 0]) == 0.0
 
 
-def test_structure_pixel_cue_ignores_a_shadow_but_not_an_edit():
+def test_invariant_pixel_cues_ignore_a_shadow_but_not_an_edit():
     rng = np.random.default_rng(1)
     ref = cv2.GaussianBlur(rng.random((96, 128, 3)).astype(np.float32), (0, 0), 1.5)
     shadow = ref.copy()
@@ -192,20 +209,43 @@ def test_structure_pixel_cue_ignores_a_shadow_but_not_an_edit():
     inside[30:60, 20:50] = True
     far = np.ones((96, 128), bool)
     far[:, 56:72] = False                       # away from the shadow boundary
-    raw = {k: pixel_cue(shadow, ref, CueConfig(pixel_cue=k), normalise=False).numpy()
-           for k in ("structure", "invariant", "l1_dssim")}
+    kinds = ("texture", "structure", "invariant", "l1_dssim")
+    raw = {k: pixel_cue(shadow, ref, CueConfig(pixel_cue=k), normalise=False).numpy() for k in kinds}
     assert raw["structure"][far].mean() < 0.02            # a local gain leaves the structure term at 1
     assert raw["invariant"][far].mean() < 0.05            # ... and the chromaticity
+    assert raw["texture"][far].mean() < 0.05              # ... and the log-ratio is flat
     assert raw["l1_dssim"][far & (np.arange(128) >= 64)].mean() > 0.1   # the paper's cue fires on it
-    for kind in ("structure", "invariant"):
+    # at the shadow's edge the structure term fires; the log-ratio is a clean step there, which the
+    # median keeps, so the texture cue stays far below its response to a real edit
+    edge = ~far
+    raw_edit = pixel_cue(edit, ref, CueConfig(pixel_cue="texture"), normalise=False).numpy()
+    assert raw["structure"][edge].mean() > 5 * raw["structure"][far].mean()
+    assert raw["texture"][edge].mean() < 0.2 * raw_edit[inside].mean()
+    assert raw["texture"][edge].mean() < 0.5 * raw["structure"][edge].mean()
+    for kind in ("texture", "structure", "invariant"):
         s_edit = pixel_cue(edit, ref, CueConfig(pixel_cue=kind)).numpy()
         assert s_edit[inside].mean() > 5 * s_edit[~inside].mean()
     # a repaint of a flat surface: no structure to compare, the chromaticity term sees it
     flat = np.full((96, 128, 3), 0.5, np.float32)
     paint = flat.copy()
     paint[30:60, 20:50] = (0.7, 0.4, 0.3)
-    inv = pixel_cue(paint, flat, CueConfig(pixel_cue="invariant"), normalise=False).numpy()
-    assert inv[35:55, 25:45].mean() > 10 * max(inv[~inside].mean(), 1e-3)
+    for kind in ("invariant", "texture"):
+        inv = pixel_cue(paint, flat, CueConfig(pixel_cue=kind), normalise=False).numpy()
+        assert inv[35:55, 25:45].mean() > 10 * max(inv[~inside].mean(), 1e-3)
+
+
+def test_pixel_cue_normalisation_is_robust_to_a_few_extreme_pixels():
+    from oscd_core.change.cues import minmax, robust_minmax
+
+    rng = np.random.default_rng(2)
+    x = torch.from_numpy(rng.random((60, 80)).astype(np.float32))
+    x[0, :5] = 50.0                               # five hot pixels
+    plain, robust = minmax(x), robust_minmax(x, 0.98)
+    assert float(plain[1:].max()) < 0.03           # min–max: the hot pixels squash the rest
+    assert float(robust.min()) == 0.0 and float(robust.max()) == 1.0
+    assert float((robust >= 1.0).float().mean()) == pytest.approx(0.02, abs=0.002)
+    assert float(robust[1:].mean()) == pytest.approx(0.51, abs=0.03)
+    assert torch.equal(robust_minmax(x, 1.0), plain)
 
 
 def test_sam2_plugin_plumbing_with_a_tiny_random_model():
@@ -354,10 +394,11 @@ def test_end_to_end_tiny_site_beats_pairwise(tiny_sites):
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=False, reason=(
-    "known limitation of L_SSF with per-image min-max cues (METHOD.md §3-4): every frame's cue is stretched to "
-    "[0, 1], and the moved light's new shadow edges are real structure changes, so the top of a change-free "
-    "frame's cue still passes the ~0.9 adaptive threshold; measured on tiny seed 1: 10.2% of pixels flagged "
-    "online, 15.1% after refinement, 11.1% by the pairwise baseline"))
+    "the tiny reference (300 iterations at 160x120) renders without the fine texture of the frames, so the "
+    "texture cue of a change-free frame reaches the range of real changes (raw 98th percentile 0.39, vs "
+    "0.14-0.16 on the dev references, whose distractor-only rounds flag 3.7% (s11) and 2.8% (s15) of pixels); "
+    "measured on tiny seed 1: 9.9% of pixels flagged online, 17.2% after refinement, 10.0% by the pairwise "
+    "baseline; with a 1000-iteration tiny reference 4.8% / 9.3% / 5.9%"))
 def test_distractor_only_round_gives_near_empty_masks(tiny_sites):
     site, dis, ref, index = tiny_sites
     det, res, gt = _run_round(dis, ref, index, ChangeConfig.preset("cpu"))

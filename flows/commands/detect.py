@@ -203,6 +203,10 @@ def bench_scene(scene: Path, cache: Path, preset: str, train_preset: str, refine
     t0 = time.perf_counter()
     out["refined"] = _scores(det.refine(refine_steps), gt)
     out["refine_s"] = time.perf_counter() - t0
+    # the 'fused_cue' mask rule (a variant): the same fusion runs, masks thresholded with the frame's cue
+    variant, _, _ = replay_online(det.gaussians, state0.views, cfg, rules=("fused_cue",))
+    out["variants"] = {"online_fused_cue": _scores(variant["fused_cue"], gt),
+                       "refined_fused_cue": _scores(det.state.masks("fused_cue"), gt)}
     off = ChangeState.create(det.gaussians, cfg.fusion)
     off.views = list(state0.views)
     t0 = time.perf_counter()
@@ -244,6 +248,9 @@ def _mean(scenes: list[dict]) -> dict:
            for k in ("online", "refined", "offline")}
     out["baselines"] = {b: {"miou": m(lambda s, b=b: s["baselines"][b]["miou"]),
                             "f1": m(lambda s, b=b: s["baselines"][b]["f1"])} for b in ("mv3dcd", "pairwise", "nearest")}
+    out["variants"] = {v: {"miou": m(lambda s, v=v: s.get("variants", {}).get(v, {}).get("miou")),
+                           "f1": m(lambda s, v=v: s.get("variants", {}).get(v, {}).get("f1"))}
+                       for v in ("online_fused_cue", "refined_fused_cue")}
     out["fps"] = m(lambda s: s["fps"])
     out["fusion_speedup"] = m(lambda s: s.get("fusion_speedup"))
     mods = scenes[0]["breakdown_ms"].keys() if scenes else []
@@ -268,6 +275,9 @@ def print_table(scenes: list[dict], mean: dict) -> None:
                    + f"{s['fps']:>7.2f}")
     typer.echo(f"{'mean':<24}" + "".join(f"{get(mean, c)['miou']:>8.3f}{get(mean, c)['f1']:>8.3f}" for c in cols)
                + f"{mean['fps']:>7.2f}")
+    if mean.get("variants", {}).get("online_fused_cue", {}).get("f1") is not None:
+        typer.echo("mask rule 'fused_cue' (variant): " + ", ".join(
+            f"{k.split('_')[0]} mIoU {v['miou']:.3f} F1 {v['f1']:.3f}" for k, v in mean["variants"].items()))
     typer.echo("breakdown (ms/frame): " + ", ".join(f"{k} {v:.1f}" for k, v in mean["breakdown_ms"].items()))
     if mean.get("fusion_speedup"):
         typer.echo(f"fusion speedup (autograd / sparse): {mean['fusion_speedup']:.1f}x")

@@ -20,12 +20,27 @@ from ..pose import PoseConfig
 class CueConfig(BaseModel):
     """Change cues C = C_pix + C_feat (METHOD.md §3)."""
 
-    pixel_cue: Literal["invariant", "structure", "l1_dssim"] = Field(
-        "invariant", description="C_pix: 'l1_dssim' = the paper's 0.8·L1 + 0.2·(1 − SSIM); 'structure' = 1 − the "
+    pixel_cue: Literal["texture", "invariant", "structure", "l1_dssim"] = Field(
+        "texture", description="C_pix: 'l1_dssim' = the paper's 0.8·L1 + 0.2·(1 − SSIM); 'structure' = 1 − the "
         "SSIM structure term σ_xy/(σ_x σ_y), unchanged by a local gain (shadow, exposure); 'invariant' = "
-        "structure + chroma_weight·|chromaticity difference|, which also sees a repaint of a flat surface "
-        "(chosen by dev-suite measurements, see README)")
-    chroma_weight: float = Field(2.0, description="weight of the chromaticity term of the 'invariant' pixel cue")
+        "structure + chroma_weight·|chromaticity difference|, which also sees a repaint of a flat surface; "
+        "'texture' = the windowed texture residual of the log-ratio image (a shadow edge is a step in it, kept "
+        "by a 3×3 median; new texture is not) + chroma_weight·|chromaticity difference| (chosen by dev-suite "
+        "measurements, see README)")
+    chroma_weight: float = Field(2.0, description="weight of the chromaticity term of the 'invariant' and "
+                                 "'texture' pixel cues")
+    texture_sigma: float = Field(0.7, description="'texture': Gaussian pre-smoothing (px) of frame and render, so "
+                                 "the render's missing fine detail does not count as new texture")
+    texture_eps: float = Field(0.05, description="'texture': log(I + eps) damps dark pixels")
+    pixel_quantile: float | None = Field(None, gt=0.5, le=1.0, description="C_pix is min–max normalised with "
+                                         "this quantile as its max (clipped to [0, 1]), so a handful of extreme "
+                                         "pixels do not set the scale; 1 = plain min–max (the paper); None = 0.98 "
+                                         "for 'texture', 1 for the other cues")
+    pixel_floor: float | None = Field(None, ge=0.0, description="the normaliser's range (quantile − min) is at "
+                                      "least this, in raw C_pix units, so a frame without changes keeps a low cue "
+                                      "instead of having its noise stretched to [0, 1]; 0 = off (the paper); None "
+                                      "= 0.3 for 'texture' (dev suite: change frames 0.17–1.9, median 0.43; "
+                                      "change-free frames 0.14–0.16), 0 for the other cues")
     l1_weight: float = Field(0.8, description="weight of the mean-over-channels L1 term of C_pix")
     dssim_weight: float = Field(0.2, description="weight of the (1 - SSIM) term of C_pix")
     ssim_window: int = Field(11, description="SSIM Gaussian window size (px)")
@@ -42,6 +57,13 @@ class CueConfig(BaseModel):
     eps: float = Field(1e-8, description="min-max normalisation epsilon")
     device: Literal["auto", "cpu", "cuda"] = "auto"
 
+    def pixel_normaliser(self) -> tuple[float, float]:
+        """(quantile, floor) of C_pix's normalisation, defaults by `pixel_cue` filled in."""
+        texture = self.pixel_cue == "texture"
+        q = self.pixel_quantile if self.pixel_quantile is not None else (0.98 if texture else 1.0)
+        floor = self.pixel_floor if self.pixel_floor is not None else (0.3 if texture else 0.0)
+        return q, floor
+
 
 class FusionConfig(BaseModel):
     """Change representation, L_SSF and the online/refine/offline optimisation (METHOD.md §4)."""
@@ -49,6 +71,10 @@ class FusionConfig(BaseModel):
     value_offset: float = Field(0.5, description="c = max(0, value_offset + value_scale * d)")
     value_scale: float = Field(0.28209479177387814, description="SH C0 = 0.2821 (official code)")
     mask_threshold: float = Field(0.5, description="binary mask: m > mask_threshold")
+    mask_rule: Literal["fused", "fused_cue"] = Field(
+        "fused", description="'fused' = the method's m > mask_threshold; 'fused_cue' (a variant, measured in "
+        "`oscd bench detect`) = (m + C/2)/2 > mask_threshold: the multi-view change map averaged with the "
+        "frame's own cue C ∈ [0, 2]")
     regulariser: bool = Field(True, description="the log(1 + mean(M)^2) term of L_SSF (False: paper's ablation)")
     n_iter: int = Field(16, description="Adam steps per incoming frame (paper: 16; speed/accuracy knob)")
     current_frame_prob: float = Field(1 / 3, description="probability that a step uses the current frame")

@@ -1,18 +1,26 @@
 """Change cues between a real frame and the reference rendered at its pose (METHOD.md §3).
 
-Pixel cue C_pix: the paper's 0.8·|I_inf − I_ren|₁ (mean over channels) + 0.2·(1 − SSIM)
-with an 11×11 Gaussian window (σ = 1.5, kornia), or (default, measured better on the
-dev suite) the illumination-invariant cue: 1 − SSIM's structure term plus the windowed
-chromaticity difference; a shadow or an exposure change leaves both near 0, a new
-object, texture or paint does not. Feature cue C_feat = Σ_d |f_inf − f_ren| on
-a dense feature grid, bilinearly upsampled; each min–max normalised on its own (the
-official code re-normalises C_feat with C_pix's range, an apparent bug), C = C_pix + C_feat.
-Dense features come from plug-ins chosen by name: `xfeat` (default), `sam2`, `none`.
+Pixel cue C_pix, one of:
+- `texture` (default, measured best on the dev suite): the texture residual of the
+  log-ratio image D = log(I_inf + ε) − log(I_ren + ε), Σ_c |D_c − median₃ₓ₃(D_c)| averaged
+  over the 11×11 Gaussian window, plus the windowed chromaticity difference. A shadow, a
+  moved light or an exposure change multiplies the image by a smooth gain, so D is flat
+  or a clean step that the median keeps; a new object, texture or paint is not;
+- `invariant`: 1 − SSIM's structure term plus the chromaticity difference;
+- `l1_dssim`: the paper's 0.8·|I_inf − I_ren|₁ (mean over channels) + 0.2·(1 − SSIM)
+  with an 11×11 Gaussian window (σ = 1.5, kornia).
+C_pix is min–max normalised with its `pixel_quantile` quantile as the max (clipped),
+over a range of at least `pixel_floor`, so a frame without changes keeps a low cue.
+Feature cue C_feat = Σ_d |f_inf − f_ren| on a dense feature grid, bilinearly
+upsampled, min–max normalised on its own (the official code re-normalises C_feat with
+C_pix's range, an apparent bug); C = C_pix + C_feat. Dense features come from
+plug-ins chosen by name: `xfeat` (default), `sam2`, `none`.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -42,6 +50,17 @@ def minmax(x: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
     """Min–max normalisation to [0, 1] of one map."""
     lo, hi = x.min(), x.max()
     return (x - lo) / (hi - lo + eps)
+
+
+def robust_minmax(x: torch.Tensor, q: float = 1.0, eps: float = 1e-8, floor: float = 0.0) -> torch.Tensor:
+    """Min–max normalisation with the q-quantile as the max, clipped to [0, 1] (q = 1: min–max);
+    the range is at least `floor`, so a map of small values stays small."""
+    if q >= 1.0 and floor <= 0.0:
+        return minmax(x, eps)
+    flat = x.reshape(-1)
+    lo = flat.min()
+    hi = flat.max() if q >= 1.0 else torch.kthvalue(flat, int(round(q * (flat.numel() - 1))) + 1).values
+    return ((x - lo) / ((hi - lo).clamp_min(floor) + eps)).clamp(0.0, 1.0)
 
 
 def ssim_map(a: torch.Tensor, b: torch.Tensor, window: int = 11) -> torch.Tensor:
@@ -80,10 +99,34 @@ def chromaticity_difference(a: torch.Tensor, b: torch.Tensor, window: int = 11, 
     return _blur((ca - cb).abs(), window, sigma).sum(1)[0]
 
 
+def _median3(x: torch.Tensor) -> torch.Tensor:
+    """3×3 median of every channel of a 1×C×H×W float tensor (OpenCV, replicated borders)."""
+    import cv2
+
+    a = x[0].detach().float().cpu().numpy()
+    return torch.from_numpy(np.stack([cv2.medianBlur(np.ascontiguousarray(ch), 3) for ch in a]))[None].to(x)
+
+
+def texture_residual(a: torch.Tensor, b: torch.Tensor, window: int = 11, sigma: float = 1.5,
+                     pre_sigma: float = 0.7, eps: float = 0.05) -> torch.Tensor:
+    """Texture of the log-ratio image (H×W): D = log(ã + eps) − log(b̃ + eps) of the two
+    images smoothed by `pre_sigma`, R = Σ_c |D_c − median₃ₓ₃(D_c)|, averaged over the Gaussian
+    window. A smooth or piecewise-constant gain (shadow, light, exposure) leaves R ≈ 0."""
+    if pre_sigma > 0:
+        k = 2 * math.ceil(3 * pre_sigma) + 1
+        a, b = _blur(torch.cat([a, b], 1), k, pre_sigma).split(a.shape[1], 1)
+    d = torch.log(a.clamp_min(0) + eps) - torch.log(b.clamp_min(0) + eps)
+    r = (d - _median3(d)).abs().sum(1, keepdim=True)
+    return _blur(r, window, sigma)[0, 0]
+
+
 def _pixel_cue(a: torch.Tensor, b: torch.Tensor, cfg: CueConfig, want_ssim: bool = True
                ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """(C_pix before normalisation, SSIM map or None) of two 1×3×H×W images."""
     s = ssim_map(a, b, cfg.ssim_window) if want_ssim or cfg.pixel_cue == "l1_dssim" else None
+    if cfg.pixel_cue == "texture":
+        c = texture_residual(a, b, cfg.ssim_window, cfg.ssim_sigma, cfg.texture_sigma, cfg.texture_eps)
+        return c + cfg.chroma_weight * chromaticity_difference(a, b, cfg.ssim_window, cfg.ssim_sigma), s
     if cfg.pixel_cue in ("structure", "invariant"):
         c = (1.0 - structure_map(a, b, cfg.ssim_window, cfg.ssim_sigma)).clamp_min(0)
         if cfg.pixel_cue == "invariant":
@@ -94,15 +137,19 @@ def _pixel_cue(a: torch.Tensor, b: torch.Tensor, cfg: CueConfig, want_ssim: bool
 
 
 def pixel_cue(inference, rendered, config: CueConfig | None = None, normalise: bool = True) -> torch.Tensor:
-    """C_pix (H×W), min–max normalised: `l1_dssim` = l1_weight·mean_c|I_inf − I_ren| +
-    dssim_weight·(1 − SSIM) (the paper), `structure` = 1 − SSIM's structure term,
-    `invariant` = structure + chroma_weight·chromaticity difference."""
+    """C_pix (H×W), normalised (min–max with the `pixel_quantile` quantile as the max):
+    `l1_dssim` = l1_weight·mean_c|I_inf − I_ren| + dssim_weight·(1 − SSIM) (the paper),
+    `structure` = 1 − SSIM's structure term, `invariant` = structure + chroma_weight·
+    chromaticity difference, `texture` = log-ratio texture residual + the same chroma term."""
     cfg = config or CueConfig()
     a, b = _to_chw(inference), _to_chw(rendered)
     if a.shape != b.shape:
         raise InputError(f"pixel cue: image {tuple(a.shape[2:])} and render {tuple(b.shape[2:])} differ in size")
     c, _ = _pixel_cue(a, b, cfg, want_ssim=False)
-    return minmax(c, cfg.eps) if normalise else c
+    if not normalise:
+        return c
+    q, floor = cfg.pixel_normaliser()
+    return robust_minmax(c, q, cfg.eps, floor)
 
 
 # ---------------------------------------------------------------------------------------
@@ -269,7 +316,8 @@ def compute_cues(inference, rendered, config: CueConfig | None = None,
         raise InputError(f"cues: image {tuple(a.shape[2:])} and render {tuple(b.shape[2:])} differ in size")
     H, W = a.shape[2:]
     c, s = _pixel_cue(a, b, cfg, want_ssim=keep_ssim)
-    cpix = minmax(c, cfg.eps)
+    q, floor = cfg.pixel_normaliser()
+    cpix = robust_minmax(c, q, cfg.eps, floor)
     ext = features if features is not None else get_dense_features(cfg)
     if isinstance(ext, NoFeatures) or cfg.feature_weight == 0:
         cfeat = torch.zeros_like(cpix)

@@ -254,17 +254,23 @@ def detect_offline(reference, pose_index, frames: Iterable[Frame], config: Chang
 
 
 def replay_online(geometry: Gaussians, views: list[ChangeView], config: ChangeConfig | str | None = None,
-                  n_iter: int | None = None) -> tuple[dict[str, np.ndarray], float, ChangeState]:
+                  n_iter: int | None = None, rules: tuple[str, ...] = ()
+                  ) -> tuple[dict[str, np.ndarray], float, ChangeState]:
     """Re-run only the online fusion on views already prepared (same poses and cues) with
-    another n_iter: masks, fusion seconds and the final state (benchmark sweeps)."""
+    another n_iter: masks, fusion seconds and the final state (benchmark sweeps). With
+    `rules`, the masks are {rule: {name: mask}} for each mask rule, from the same run."""
     cfg = resolve_config(config)
     st = ChangeState.create(geometry, cfg.fusion)
-    masks = {}
+    masks: dict = {r: {} for r in rules}
     t0 = time.perf_counter()
     for v in views:
         st.views.append(v)
         fuse_frame(st, n_iter)
-        masks[v.name] = st.mask(len(st.views) - 1)
+        if rules:
+            for r in rules:
+                masks[r][v.name] = st.mask(len(st.views) - 1, r)
+        else:
+            masks[v.name] = st.mask(len(st.views) - 1)
     return masks, time.perf_counter() - t0, st
 
 

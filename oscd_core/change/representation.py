@@ -158,12 +158,20 @@ class ChangeState:
         v = self.views[i]
         return v.render(self.values()).clamp(0, 1).reshape(v.height, v.width)
 
-    def mask(self, i: int) -> np.ndarray:
-        """Binary change mask m > threshold at view i (H×W bool)."""
-        return (self.change_map(i) > self.config.mask_threshold).numpy()
+    def mask(self, i: int, rule: str | None = None) -> np.ndarray:
+        """Binary change mask at view i (H×W bool): m > threshold (`mask_rule` 'fused'), or
+        (m + C/2)/2 > threshold with the view's own cue C ('fused_cue')."""
+        rule = rule or self.config.mask_rule
+        m = self.change_map(i)
+        if rule == "fused_cue":
+            v = self.views[i]
+            m = 0.5 * (m + 0.5 * v.cue.reshape(v.height, v.width))
+        elif rule != "fused":
+            raise ValueError(f"unknown mask rule {rule!r}; choose 'fused' or 'fused_cue'")
+        return (m > self.config.mask_threshold).numpy()
 
-    def masks(self) -> dict[str, np.ndarray]:
-        return {v.name: self.mask(i) for i, v in enumerate(self.views)}
+    def masks(self, rule: str | None = None) -> dict[str, np.ndarray]:
+        return {v.name: self.mask(i, rule) for i, v in enumerate(self.views)}
 
     def fork(self) -> "ChangeState":
         """An independent copy of the optimisation state that shares the (read-only) views."""
