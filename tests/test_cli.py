@@ -141,7 +141,7 @@ def test_read_command_errors(store, tmp_path, capsys):
     assert_user_error(code, err, "no completed round 3")
 
 
-def test_cue_option_errors_and_overrides(tmp_path, capsys):
+def test_cue_and_mask_rule_option_errors_and_overrides(tmp_path, capsys):
     from flows.commands.detect import _config
 
     code, _, err = oscd("bench", "detect", "--json", str(tmp_path / "b.json"), "--cue", "bogus=1", capsys=capsys)
@@ -154,6 +154,10 @@ def test_cue_option_errors_and_overrides(tmp_path, capsys):
     assert not (tmp_path / "b.json").exists()
     cfg = _config("cpu", None, None, cue={"pixel_cue": "l1_dssim", "feature_upsample": "1"})
     assert cfg.cues.pixel_cue == "l1_dssim" and cfg.cues.feature_upsample == 1.0
+    assert cfg.cues.pixel_normaliser() == (1.0, 0.0)      # the paper's cue keeps plain min–max
+    code, _, err = oscd("detect", str(tmp_path), "--out", str(tmp_path / "o"), "--mask-rule", "vote", capsys=capsys)
+    assert_user_error(code, err, "--mask-rule")
+    assert not (tmp_path / "o").exists()
 
 
 def test_user_error_in_a_fresh_process_has_no_traceback(tmp_path):

@@ -90,17 +90,24 @@ def train_config(preset: str, iterations: int | None = None):
                               densify_until=iterations * 3 // 4, densify_every=50)
 
 
+MASK_RULES = ("fused", "fused_cue")
+
+
 def run_detect(scene: Path, out: Path, preset: str = "cpu", iters: int | None = None, feature: str | None = None,
                colmap: Path | None = None, reference_ply: Path | None = None, train_preset: str | None = None,
                gt_poses: bool = False, refine_steps: int | None = None, train_iters: int | None = None,
-               init_scale: float | None = None, cue: dict | None = None) -> dict:
+               init_scale: float | None = None, cue: dict | None = None, mask_rule: str | None = None) -> dict:
     """The body of `oscd detect` (a plain function the flows can call)."""
     from oscd_core.change import OnlineDetector, SceneLayout, build_reference, detect_online, frames_from_folder
     from oscd_core.change.scene import inference_camera, load_gt_masks
 
+    cfg = _config(preset, iters, feature, cue=cue)
+    if mask_rule is not None:
+        if mask_rule not in MASK_RULES:
+            raise InputError(f"--mask-rule {mask_rule!r}: choose one of {', '.join(MASK_RULES)}")
+        cfg = cfg.with_fusion(mask_rule=mask_rule)
     layout = SceneLayout.from_dir(scene, colmap, use_gt_poses=gt_poses)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = _config(preset, iters, feature, cue=cue)
     t0 = time.perf_counter()
     ref, index = build_reference(layout, out / "cache", preset, reference_ply,
                                  train_config(train_preset or preset, train_iters), cfg.pose, init_scale=init_scale)
@@ -190,6 +197,8 @@ def bench_scene(scene: Path, cache: Path, preset: str, train_preset: str, refine
     frames = list(frames_from_folder(layout.inference_images, intr))   # read before timing: I/O excluded
     det = OnlineDetector(ref, index, cfg)
     det.localiser  # noqa: B018 - one-time setup outside the timed loop
+    if frames and ref.cameras:
+        det.warm_up(next(iter(ref.cameras.values())).resized(frames[0].camera.width, frames[0].camera.height))
     t0 = time.perf_counter()
     results = [det.process(f) for f in frames]
     wall = time.perf_counter() - t0
@@ -301,10 +310,12 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         init_scale: Optional[float] = typer.Option(None, "--init-scale", help="initial Gaussian size factor (e.g. 0.5)"),
         cue: Optional[list[str]] = typer.Option(None, "--cue", help="cue setting KEY=VALUE (repeatable), e.g. "
                                                 "pixel_cue=l1_dssim, feature_upsample=1"),
+        mask_rule: Optional[str] = typer.Option(None, "--mask-rule", help="fused (m > 0.5, default) or fused_cue "
+                                                "(the change map averaged with the frame's cue)"),
     ) -> None:
         """Online change detection on one scene; writes masks, poses, timings (and an evaluation)."""
         s = run_detect(scene, out, preset, iters, feature, colmap, reference_ply, train_preset, gt_poses, refine_steps,
-                       train_iters, init_scale, parse_cue_options(cue))
+                       train_iters, init_scale, parse_cue_options(cue), mask_rule)
         t = s["timings"]
         typer.echo(f"{t['localised']}/{t['frames']} frames localised, {t['fps']:.2f} fps online; masks in {out}")
         for k, v in s.get("evaluation", {}).items():

@@ -140,6 +140,12 @@ class OnlineDetector:
             bw = BlendWeights(bw.pixel[keep], bw.gaussian[keep], bw.weight[keep], bw.height, bw.width, bw.n_gaussians)
         return rgb, ChangeView.from_weights("", camera, torch.zeros(0), bw)
 
+    def warm_up(self, camera: Camera) -> None:
+        """Compile or load the kernels and models once, outside any timed loop: one render of
+        R_ref at `camera` and the cues of that render against itself."""
+        rendered, _ = self.render_reference(camera, self.config.fusion.min_weight)
+        compute_cues(rendered, rendered, self.config.cues, self.features)
+
     def process(self, frame: Frame, camera: Camera | None = None, n_iter: int | None = None) -> FrameResult:
         """Detect changes in one frame. `camera`: a known pose (skips localisation)."""
         cfg = self.config

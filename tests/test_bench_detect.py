@@ -1,0 +1,45 @@
+"""`oscd bench detect` runs end to end on the tiny site (short schedules) and writes the
+JSON issue 5 documents: per-scene and mean scores of every method, FPS, the per-module
+breakdown, the fusion speedup and the n_iter sweep."""
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from flows.cli import app
+
+METHODS = ("online", "refined", "offline")
+BASELINES = ("mv3dcd", "pairwise", "nearest")
+MODULES = {"descriptors", "retrieval", "pose", "render", "cues", "fusion", "mask"}
+
+
+def _scores_ok(s: dict) -> bool:
+    return {"miou", "f1"} <= set(s) and all(0.0 <= s[k] <= 1.0 for k in ("miou", "f1"))
+
+
+@pytest.mark.slow
+def test_bench_detect_writes_the_documented_json(tmp_path):
+    from oscd_core.synthetic import cached_site
+
+    site = cached_site("tiny", 1)
+    out = tmp_path / "detect.json"
+    res = CliRunner().invoke(app, ["bench", "detect", "--scene", str(site), "--json", str(out),
+                                   "--cache", str(tmp_path / "cache"), "--train-preset", "test",
+                                   "--train-iters", "120", "--refine-steps", "40", "--offline-steps", "40",
+                                   "--speed-steps", "2"])
+    assert res.exit_code == 0, res.output
+    data = json.loads(out.read_text())
+    scene = data["scenes"][site.name]
+    for block in (scene, data["mean"]):
+        assert all(_scores_ok(block[m]) for m in METHODS)
+        assert all(_scores_ok(block["baselines"][b]) for b in BASELINES)
+        assert all(_scores_ok(block["variants"][v]) for v in ("online_fused_cue", "refined_fused_cue"))
+        assert set(block["breakdown_ms"]) == MODULES and block["breakdown_ms"]["render"] > 0
+        assert set(block["sweep"]) == {"2", "4", "8", "16", "32"}
+        assert all(v["fps"] > 0 and 0 <= v["f1"] <= 1 for v in block["sweep"].values())
+    assert scene["localised"] >= scene["frames"] - 1 and data["fps"] > 0
+    # the sparse and the autograd fusion paths ran the same steps with the same losses
+    assert scene["fusion_ms_per_step"]["max_loss_diff"] < 1e-3 and data["fusion_speedup"] > 1
+    assert data["settings"]["n_scenes"] == 1
+    assert "mIoU / F1 per method" in res.output and "sweep n_iter" in res.output
