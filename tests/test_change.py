@@ -246,6 +246,18 @@ def test_pixel_cue_normalisation_is_robust_to_a_few_extreme_pixels():
     assert float((robust >= 1.0).float().mean()) == pytest.approx(0.02, abs=0.002)
     assert float(robust[1:].mean()) == pytest.approx(0.51, abs=0.03)
     assert torch.equal(robust_minmax(x, 1.0), plain)
+    # a floor on the range: a map of small values stays small instead of being stretched to [0, 1]
+    small = x[1:] * 0.1
+    assert float(robust_minmax(small, 1.0, floor=1.0).max()) == pytest.approx(0.1, abs=1e-3)
+    fa = torch.zeros(6, 8, 4)
+    fb = fa.clone()
+    fb[2:4, 3:5] = 0.5                               # raw difference 2 in a few cells
+    assert float(feature_cue(fa, fb, 48, 64).max()) == pytest.approx(1.0, abs=1e-6)
+    assert float(feature_cue(fa, fb, 48, 64, floor=8.0).max()) == pytest.approx(0.25, abs=1e-3)
+    # the defaults: the texture cue set has both floors, the paper's cues none
+    assert CueConfig().pixel_normaliser() == (0.98, 0.3) and CueConfig().feature_range_floor() == 7.0
+    paper = CueConfig(pixel_cue="l1_dssim")
+    assert paper.pixel_normaliser() == (1.0, 0.0) and paper.feature_range_floor() == 0.0
 
 
 def test_sam2_plugin_plumbing_with_a_tiny_random_model():
@@ -392,22 +404,38 @@ def test_end_to_end_tiny_site_beats_pairwise(tiny_sites):
     pytest.tiny_changed_fraction = float(np.mean([m.mean() for m in det.masks().values()]))
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "the tiny reference (300 iterations at 160x120) renders without the fine texture of the frames, so the "
-    "texture cue of a change-free frame reaches the range of real changes (raw 98th percentile 0.39, vs "
-    "0.14-0.16 on the dev references, whose distractor-only rounds flag 3.7% (s11) and 2.8% (s15) of pixels); "
-    "measured on tiny seed 1: 9.9% of pixels flagged online, 17.2% after refinement, 10.0% by the pairwise "
-    "baseline; with a 1000-iteration tiny reference 4.8% / 9.3% / 5.9%"))
-def test_distractor_only_round_gives_near_empty_masks(tiny_sites):
+@pytest.fixture(scope="module")
+def distractor_round(tiny_sites):
+    """The distractor-only round of the tiny site, online, then refined (800 steps)."""
     site, dis, ref, index = tiny_sites
-    det, res, gt = _run_round(dis, ref, index, ChangeConfig.preset("cpu"))
+    det, res, gt = _run_round(dis, ref, index, ChangeConfig.preset("cpu").model_copy(update={"keep_cues": True}))
     assert not any(m.any() for m in gt.values())
     ok = [r for r in res if r.ok]
     assert len(ok) >= len(res) - 1
+    from oscd_core.change.baselines import pairwise_masks
+
+    pairwise = float(np.mean([m.mean() for m in pairwise_masks(det.cues).values()]))
     online = float(np.mean([r.mask.mean() for r in ok]))
     refined = float(np.mean([m.mean() for m in det.refine(800).values()]))
-    assert online < 0.02 and refined < 0.02, (online, refined)
+    return online, refined, pairwise
+
+
+@pytest.mark.slow
+def test_distractor_only_round_gives_near_empty_online_masks(distractor_round):
+    online, _, pairwise = distractor_round
+    assert online < 0.02, online            # measured 0.7 % (pairwise 3.5 %) on tiny seed 1
+    assert online < pairwise
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=False, reason=(
+    "800 refinement steps over all frames push the few strongest distractor cues (a moved light's shadow on "
+    "the tiny reference, 300 iterations at 160x120, which lacks the frames' fine texture) past L_SSF's "
+    "adaptive threshold; measured on tiny seed 1: 2.9% of pixels flagged after refinement (online 0.7%); "
+    "on the dev references' distractor-only rounds the online masks flag 1.0-1.6%"))
+def test_distractor_only_round_stays_near_empty_after_refinement(distractor_round):
+    _, refined, _ = distractor_round
+    assert refined < 0.02, refined
 
 
 def test_refine_is_a_fixed_number_of_extra_steps_and_offline_mode(wall_state):

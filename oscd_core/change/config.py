@@ -45,6 +45,11 @@ class CueConfig(BaseModel):
     dssim_weight: float = Field(0.2, description="weight of the (1 - SSIM) term of C_pix")
     ssim_window: int = Field(11, description="SSIM Gaussian window size (px)")
     ssim_sigma: float = Field(1.5, description="SSIM Gaussian window sigma (px); kornia's fixed value")
+    feature_floor: float | None = Field(None, ge=0.0, description="C_feat's min–max range is at least this, in raw "
+                                        "Σ_d|f_inf − f_ren| units, so shadows and lighting that shift the features "
+                                        "a little are not stretched to [0, 1] in a change-free frame; 0 = off (the "
+                                        "paper); None = 7 for 'xfeat' with the 'texture' pixel cue (dev suite at "
+                                        "2×: change frames reach 6.4–9.5, change-free frames 4.8–7.3), else 0")
     feature: str = Field("xfeat", description="dense feature plug-in: 'xfeat', 'sam2' or 'none'")
     feature_weight: float = Field(1.0, description="C = C_pix + feature_weight * C_feat (paper: 1)")
     feature_max_side: int = Field(640, description="images are fed to the feature extractor at most this large")
@@ -63,6 +68,12 @@ class CueConfig(BaseModel):
         q = self.pixel_quantile if self.pixel_quantile is not None else (0.98 if texture else 1.0)
         floor = self.pixel_floor if self.pixel_floor is not None else (0.3 if texture else 0.0)
         return q, floor
+
+    def feature_range_floor(self) -> float:
+        """The floor of C_feat's normalisation, the default by `feature` filled in."""
+        if self.feature_floor is not None:
+            return self.feature_floor
+        return 7.0 if self.feature == "xfeat" and self.pixel_cue == "texture" else 0.0
 
 
 class FusionConfig(BaseModel):

@@ -13,7 +13,7 @@ C_pix is min–max normalised with its `pixel_quantile` quantile as the max (cli
 over a range of at least `pixel_floor`, so a frame without changes keeps a low cue.
 Feature cue C_feat = Σ_d |f_inf − f_ren| on a dense feature grid, bilinearly
 upsampled, min–max normalised on its own (the official code re-normalises C_feat with
-C_pix's range, an apparent bug); C = C_pix + C_feat. Dense features come from
+C_pix's range, an apparent bug) over a range of at least `feature_floor`; C = C_pix + C_feat. Dense features come from
 plug-ins chosen by name: `xfeat` (default), `sam2`, `none`.
 """
 
@@ -280,15 +280,17 @@ def get_dense_features(config: CueConfig | None = None) -> DenseFeatures:
 
 
 def feature_cue(f_inf: torch.Tensor, f_ren: torch.Tensor, height: int, width: int,
-                valid: tuple[float, float] = (1.0, 1.0), eps: float = 1e-8, normalise: bool = True) -> torch.Tensor:
+                valid: tuple[float, float] = (1.0, 1.0), eps: float = 1e-8, normalise: bool = True,
+                floor: float = 0.0) -> torch.Tensor:
     """C_feat (H×W): Σ_d |f_inf − f_ren| on the h×w grid, the part covering the image
-    (`valid` fractions) bilinearly upsampled to H×W, min–max normalised."""
+    (`valid` fractions) bilinearly upsampled to H×W, min–max normalised over a range of at
+    least `floor`."""
     d = (f_inf - f_ren).abs().sum(-1)
     gh, gw = d.shape
     vh, vw = max(1, round(gh * valid[1])), max(1, round(gw * valid[0]))
     d = d[:vh, :vw]
     up = F.interpolate(d[None, None], size=(height, width), mode="bilinear", align_corners=False)[0, 0]
-    return minmax(up, eps) if normalise else up
+    return robust_minmax(up, 1.0, eps, floor) if normalise else up
 
 
 @dataclass
@@ -326,6 +328,6 @@ def compute_cues(inference, rendered, config: CueConfig | None = None,
         ib = b[0].permute(1, 2, 0).numpy()
         fa = ext(ia) if inference_features is None else inference_features.float().cpu()
         fb = ext(ib)
-        cfeat = feature_cue(fa, fb, H, W, ext.valid_fraction(W, H), cfg.eps)
+        cfeat = feature_cue(fa, fb, H, W, ext.valid_fraction(W, H), cfg.eps, floor=cfg.feature_range_floor())
     comb = cpix + cfg.feature_weight * cfeat
     return ChangeCues(cpix, cfeat, comb, s if keep_ssim else None)
