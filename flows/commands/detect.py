@@ -213,8 +213,8 @@ def bench_scene(scene: Path, cache: Path, preset: str, train_preset: str, refine
     out["refined"] = _scores(det.refine(refine_steps), gt)
     out["refine_s"] = time.perf_counter() - t0
     # the 'fused_cue' mask rule (a variant): the same fusion runs, masks thresholded with the frame's cue
-    variant, _, _ = replay_online(det.gaussians, state0.views, cfg, rules=("fused_cue",))
-    out["variants"] = {"online_fused_cue": _scores(variant["fused_cue"], gt),
+    variant, _, _ = replay_online(det.gaussians, state0.views, cfg, rule="fused_cue")
+    out["variants"] = {"online_fused_cue": _scores(variant, gt),
                        "refined_fused_cue": _scores(det.state.masks("fused_cue"), gt)}
     off = ChangeState.create(det.gaussians, cfg.fusion)
     off.views = list(state0.views)

@@ -136,6 +136,12 @@ def _pixel_cue(a: torch.Tensor, b: torch.Tensor, cfg: CueConfig, want_ssim: bool
     return cfg.l1_weight * l1 + cfg.dssim_weight * (1.0 - s), s
 
 
+def _normalise_pixel(c: torch.Tensor, cfg: CueConfig) -> torch.Tensor:
+    """C_pix normalised as `cfg` says (quantile max, range floor; defaults by cue kind)."""
+    q, floor = cfg.pixel_normaliser()
+    return robust_minmax(c, q, cfg.eps, floor)
+
+
 def pixel_cue(inference, rendered, config: CueConfig | None = None, normalise: bool = True) -> torch.Tensor:
     """C_pix (H×W), normalised (min–max with the `pixel_quantile` quantile as the max):
     `l1_dssim` = l1_weight·mean_c|I_inf − I_ren| + dssim_weight·(1 − SSIM) (the paper),
@@ -146,10 +152,7 @@ def pixel_cue(inference, rendered, config: CueConfig | None = None, normalise: b
     if a.shape != b.shape:
         raise InputError(f"pixel cue: image {tuple(a.shape[2:])} and render {tuple(b.shape[2:])} differ in size")
     c, _ = _pixel_cue(a, b, cfg, want_ssim=False)
-    if not normalise:
-        return c
-    q, floor = cfg.pixel_normaliser()
-    return robust_minmax(c, q, cfg.eps, floor)
+    return _normalise_pixel(c, cfg) if normalise else c
 
 
 # ---------------------------------------------------------------------------------------
@@ -318,8 +321,7 @@ def compute_cues(inference, rendered, config: CueConfig | None = None,
         raise InputError(f"cues: image {tuple(a.shape[2:])} and render {tuple(b.shape[2:])} differ in size")
     H, W = a.shape[2:]
     c, s = _pixel_cue(a, b, cfg, want_ssim=keep_ssim)
-    q, floor = cfg.pixel_normaliser()
-    cpix = robust_minmax(c, q, cfg.eps, floor)
+    cpix = _normalise_pixel(c, cfg)
     ext = features if features is not None else get_dense_features(cfg)
     if isinstance(ext, NoFeatures) or cfg.feature_weight == 0:
         cfeat = torch.zeros_like(cpix)

@@ -260,23 +260,19 @@ def detect_offline(reference, pose_index, frames: Iterable[Frame], config: Chang
 
 
 def replay_online(geometry: Gaussians, views: list[ChangeView], config: ChangeConfig | str | None = None,
-                  n_iter: int | None = None, rules: tuple[str, ...] = ()
+                  n_iter: int | None = None, rule: str | None = None
                   ) -> tuple[dict[str, np.ndarray], float, ChangeState]:
     """Re-run only the online fusion on views already prepared (same poses and cues) with
-    another n_iter: masks, fusion seconds and the final state (benchmark sweeps). With
-    `rules`, the masks are {rule: {name: mask}} for each mask rule, from the same run."""
+    another n_iter (or another mask `rule`): masks, fusion seconds and the final state
+    (benchmark sweeps and variants)."""
     cfg = resolve_config(config)
     st = ChangeState.create(geometry, cfg.fusion)
-    masks: dict = {r: {} for r in rules}
+    masks = {}
     t0 = time.perf_counter()
     for v in views:
         st.views.append(v)
         fuse_frame(st, n_iter)
-        if rules:
-            for r in rules:
-                masks[r][v.name] = st.mask(len(st.views) - 1, r)
-        else:
-            masks[v.name] = st.mask(len(st.views) - 1)
+        masks[v.name] = st.mask(len(st.views) - 1, rule)
     return masks, time.perf_counter() - t0, st
 
 

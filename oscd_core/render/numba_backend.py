@@ -85,12 +85,17 @@ if numba is not None:
         return tx0, ty0, min(TILE, width - tx0), min(TILE, height - ty0)
 
     @njit(cache=True, inline="always")
-    def _span_terms(a, b, c, op, k1):
-        """Per-Gaussian terms of `_row_span` (float64): usable, 2·ln(op/k1), b² − ac, 1/a."""
+    def _span_terms(a, b, c, op, k1, x0g, x1g, tx0, tw):
+        """Per-Gaussian setup of `_row_span` in one tile: (skip, usable, 2·ln(op/k1), b² − ac,
+        1/a, first and last column of the box in the tile). `skip` when op < k1: alpha ≤ op
+        stays below 1/255 at every pixel."""
+        xa, xb = max(x0g, tx0), min(x1g, tx0 + tw - 1)
+        if op < k1:
+            return True, False, 0.0, 0.0, 0.0, xa, xb
         a, b, c = np.float64(a), np.float64(b), np.float64(c)
         if a <= 0.0:
-            return False, 0.0, 0.0, 0.0
-        return True, 2.0 * np.log(np.float64(op) / np.float64(k1)), b * b - a * c, 1.0 / a
+            return False, False, 0.0, 0.0, 0.0, xa, xb
+        return False, True, 2.0 * np.log(np.float64(op) / np.float64(k1)), b * b - a * c, 1.0 / a, xa, xb
 
     @njit(cache=True, inline="always")
     def _row_span(span, r2, det, inv_a, a, b, mx, dy, xa, xb):
@@ -132,10 +137,9 @@ if numba is not None:
                 break
             g = lists[j]
             mx, my, a, b, c, op = geom[g, 0], geom[g, 1], geom[g, 2], geom[g, 3], geom[g, 4], geom[g, 5]
-            if op < k[1]:
-                continue                          # alpha ≤ opacity < 1/255 at every pixel
-            span, r2, det, inv_a = _span_terms(a, b, c, op, k[1])
-            xa, xb = max(x0[g], tx0), min(x1[g], tx0 + tw - 1)
+            skip, span, r2, det, inv_a, xa, xb = _span_terms(a, b, c, op, k[1], x0[g], x1[g], tx0, tw)
+            if skip:
+                continue
             for y in range(max(y0[g], ty0), min(y1[g], ty0 + th - 1) + 1):
                 dy = cy[y] - my
                 xs, xe = _row_span(span, r2, det, inv_a, a, b, mx, dy, xa, xb)
@@ -223,10 +227,9 @@ if numba is not None:
         for j in range(j_end, starts[t] - 1, -1):
             g = lists[j]
             mx, my, a, b, c, op = geom[g, 0], geom[g, 1], geom[g, 2], geom[g, 3], geom[g, 4], geom[g, 5]
-            if op < k[1]:
+            skip, span, r2, det, inv_a, xa, xb = _span_terms(a, b, c, op, k[1], x0[g], x1[g], tx0, tw)
+            if skip:
                 continue
-            span, r2, det, inv_a = _span_terms(a, b, c, op, k[1])
-            xa, xb = max(x0[g], tx0), min(x1[g], tx0 + tw - 1)
             for y in range(max(y0[g], ty0), min(y1[g], ty0 + th - 1) + 1):
                 dy = cy[y] - my
                 xs, xe = _row_span(span, r2, det, inv_a, a, b, mx, dy, xa, xb)
