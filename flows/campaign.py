@@ -20,6 +20,7 @@ from prefect import flow
 from prefect.runtime import flow_run
 
 import tasks
+from oscd_core.io import list_images
 from tasks import FrameSource, RoundConfig, SurveyConfig, steps
 
 SURVEY_FLOW = "reference-survey"
@@ -81,7 +82,7 @@ def _run_id() -> str | None:
 def folder_fingerprint(folder: str | Path) -> str:
     """Names, sizes and mtimes of the images of a folder: a cache key for its contents."""
     h = hashlib.sha256()
-    for p in steps.list_images(folder):
+    for p in list_images(folder):
         st = p.stat()
         h.update(f"{p.name}:{st.st_size}:{st.st_mtime_ns};".encode())
     return h.hexdigest()[:16]
@@ -90,7 +91,7 @@ def folder_fingerprint(folder: str | Path) -> str:
 def _workdir(store: str, site: str) -> str:
     local = not any(store.startswith(p) for p in ("s3://", "gs://", "gcs://", "az://"))
     base = Path(store) / ".work" / site if local else Path(os.environ.get("TMPDIR", "/tmp")) / "oscd-work" / site
-    return str(base / "sfm")
+    return str(base)
 
 
 @flow(name=SURVEY_FLOW, description="SfM → reference 3DGS → pose index → commit (tag round-000)")

@@ -148,7 +148,7 @@ def _short(v) -> str:
 def _find_image(folder: str | None, name: str) -> Path | None:
     if not folder:
         return None
-    from tasks.steps import IMAGE_SUFFIXES
+    from oscd_core.io import IMAGE_SUFFIXES
 
     for suf in IMAGE_SUFFIXES:
         p = Path(folder) / f"{name}{suf}"
@@ -175,7 +175,7 @@ def _render_reference(gaussians, frames: dict, i: int) -> np.ndarray | None:
 
 def write_round_page(site, k: int, out: Path, nav: str = "") -> Path:
     """Write `out/round_NNN.html` and its images into `out/round_NNN/`."""
-    from tasks.steps import read_image, read_mask
+    from oscd_core.io import read_image, read_mask
 
     summary = site.round_summary(k)
     view = site.view()

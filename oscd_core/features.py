@@ -23,6 +23,7 @@ from pydantic import BaseModel, Field
 
 from .errors import InputError
 from .config import preset_values
+from .io import read_image
 
 log = logging.getLogger(__name__)
 
@@ -66,20 +67,10 @@ class Keypoints:
 # ---------------------------------------------------------------------------------------
 # image helpers
 # ---------------------------------------------------------------------------------------
-def load_image(path: str | Path) -> np.ndarray:
-    """Read an image file as H×W×3 float32 RGB in [0, 1]."""
-    import cv2
-
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
-        raise InputError(f"cannot read image {path}: missing or not an image file")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
-
-
 def as_float_rgb(image) -> np.ndarray:
     """Accept a path, an H×W(×C) uint8/float array or a C×H×W tensor; return H×W×3 float32 in [0, 1]."""
     if isinstance(image, (str, Path)):
-        return load_image(image)
+        return read_image(image)
     if isinstance(image, torch.Tensor):
         t = image.detach().cpu()
         if t.ndim == 3 and t.shape[0] in (1, 3) and t.shape[-1] not in (1, 3):

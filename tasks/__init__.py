@@ -16,7 +16,7 @@ from prefect.cache_policies import INPUTS, NO_CACHE, TASK_SOURCE
 from oscd_core.errors import OscdError
 
 from . import steps
-from .steps import FrameSource, OnlineOutcome, RoundConfig, SurveyCameras, SurveyConfig
+from .steps import FrameSource, OnlineOutcome, RoundConfig, ReferenceCameras, SurveyConfig
 
 #: heavy stages: cached on their inputs and on the task's code, results persisted
 CACHED = INPUTS + TASK_SOURCE
@@ -38,14 +38,14 @@ def not_user_error(task, task_run, state) -> bool:
 @task(name="reconstruct-cameras", cache_policy=CACHED, persist_result=True, retries=1,
       retry_delay_seconds=1, retry_condition_fn=not_user_error)
 def reconstruct_cameras(images_dir: str, colmap_dir: str | None, workdir: str, sfm_preset: str,
-                        fingerprint: str) -> SurveyCameras:
+                        fingerprint: str) -> ReferenceCameras:
     """SfM (or the given COLMAP model); `fingerprint` of the image folder keys the cache."""
     get_run_logger().info("cameras of %s from %s", images_dir, colmap_dir or "SfM")
     return steps.reconstruct_cameras(images_dir, colmap_dir, workdir, sfm_preset)
 
 
 @task(name="train-reference", cache_policy=CACHED, persist_result=True)
-def train_reference(cams: SurveyCameras, train_preset: str):
+def train_reference(cams: ReferenceCameras, train_preset: str):
     get_run_logger().info("training the reference 3DGS on %d images (preset %s)", len(cams.cameras), train_preset)
     result = steps.train_reference_scene(cams, train_preset)
     get_run_logger().info("reference 3DGS: %d Gaussians, PSNR %.2f", len(result.gaussians), result.psnr_train)
@@ -53,14 +53,14 @@ def train_reference(cams: SurveyCameras, train_preset: str):
 
 
 @task(name="build-pose-index", cache_policy=CACHED, persist_result=True)
-def build_pose_index(cams: SurveyCameras, pose_preset: str):
+def build_pose_index(cams: ReferenceCameras, pose_preset: str):
     get_run_logger().info("building the pose index of %d reference images", len(cams.cameras))
     return steps.build_reference_pose_index(cams, pose_preset)
 
 
 @task(name="commit-reference", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=1,
       retry_condition_fn=not_user_error)
-def commit_reference(site, train, index, cams: SurveyCameras, flow_run_id: str | None, cfg_hash: str,
+def commit_reference(site, train, index, cams: ReferenceCameras, flow_run_id: str | None, cfg_hash: str,
                      timings: dict[str, float] | None = None) -> str:
     snapshot = steps.commit_reference(site, train, index, cams, flow_run_id, cfg_hash, timings)
     get_run_logger().info("site %s: reference committed as %s (tag round-000)", site.id, snapshot)
@@ -98,6 +98,6 @@ def commit_round(site, round: int, outcome: OnlineOutcome, refined, source: Fram
     return metrics
 
 
-__all__ = ["CACHED", "FrameSource", "OnlineOutcome", "RoundConfig", "SurveyCameras", "SurveyConfig",
+__all__ = ["CACHED", "FrameSource", "OnlineOutcome", "RoundConfig", "ReferenceCameras", "SurveyConfig",
            "build_pose_index", "commit_reference", "commit_round", "detect_online", "not_user_error",
            "reconstruct_cameras", "refine", "steps", "train_reference"]

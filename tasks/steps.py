@@ -22,10 +22,12 @@ from pydantic import BaseModel, Field
 
 from oscd_core.camera import Camera, Frame
 from oscd_core.errors import InputError, StoreError
+from oscd_core.io import IMAGE_SUFFIXES, image_size, list_images, load_gt_masks
+from oscd_core.metrics import evaluate_masks
+from oscd_core.recon.reference import ReferenceCameras, build_index, reference_cameras, train_gaussians
 
 log = logging.getLogger(__name__)
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 STOP_MARKER = "DONE"
 SURVEY_STAGE = "survey"
 DETECT_STAGE = "detect"
@@ -75,31 +77,6 @@ def config_hash(*configs: BaseModel | Mapping | None) -> str:
 # ---------------------------------------------------------------------------------------
 # inputs: image folders
 # ---------------------------------------------------------------------------------------
-def list_images(folder: str | Path) -> list[Path]:
-    folder = Path(folder)
-    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
-
-
-def read_image(path: str | Path) -> np.ndarray:
-    """H×W×3 float32 RGB in [0, 1]; InputError for an unreadable, corrupt or truncated file."""
-    from PIL import Image, UnidentifiedImageError
-
-    path = Path(path)
-    try:
-        with Image.open(path) as im:
-            im.load()  # decodes fully: a truncated file raises here
-            rgb = np.asarray(im.convert("RGB"))
-    except (OSError, UnidentifiedImageError, ValueError, SyntaxError) as exc:
-        raise InputError(f"cannot read image {path}: {exc}; replace or remove the file") from None
-    return rgb.astype(np.float32) / 255.0
-
-
-def image_size(path: str | Path) -> tuple[int, int]:
-    """(width, height) of an image, after checking the whole file decodes."""
-    im = read_image(path)
-    return im.shape[1], im.shape[0]
-
-
 def check_image_folder(folder: str | Path, what: str = "images", expected_size: tuple[int, int] | None = None,
                        min_images: int = 1, allow_empty: bool = False) -> list[Path]:
     """The images of `folder`, after checking each decodes and all have one size.
@@ -191,88 +168,33 @@ def next_round(site) -> int:
 # ---------------------------------------------------------------------------------------
 # reference survey
 # ---------------------------------------------------------------------------------------
-@dataclass
-class SurveyCameras:
-    """The reference capture's cameras (by image name), sparse points and image folder."""
-
-    cameras: dict[str, Camera]
-    points: np.ndarray
-    colors: np.ndarray
-    images_dir: str
-    source: str  # "sfm" or "colmap"
-    seconds: float = 0.0
-
-    @property
-    def names(self) -> list[str]:
-        return sorted(self.cameras)
-
-    # `seconds` is left out of the pickled state: downstream stages are cached on this
-    # object's hash, which must not change with how long SfM took.
-    def __getstate__(self) -> dict:
-        return {k: v for k, v in self.__dict__.items() if k != "seconds"}
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update({"seconds": 0.0, **state})
+def reconstruct_cameras(images_dir: str, colmap_dir: str | None, workdir: str, sfm_preset: str = "cpu"
+                        ) -> ReferenceCameras:
+    """Step 1: pinhole cameras of the reference images (the reference stage's step 1)."""
+    return reference_cameras(images_dir, workdir, colmap_dir, sfm_preset)
 
 
-def reconstruct_cameras(images_dir: str, colmap_dir: str | None, workdir: str, sfm_preset: str = "cpu") -> SurveyCameras:
-    """Step 1: cameras of the reference images, from a given COLMAP model or by SfM."""
-    from oscd_core.camera import read_colmap_model
-
-    t0 = time.perf_counter()
-    if colmap_dir:
-        if not Path(colmap_dir).is_dir():
-            raise InputError(f"COLMAP model folder not found: {colmap_dir}")
-        model = read_colmap_model(colmap_dir)
-        if model.distorted:
-            raise InputError(f"the COLMAP model {colmap_dir} has lens distortion; undistort it to PINHOLE "
-                             "or leave out --colmap to run SfM")
-        images = {p.name for p in list_images(images_dir)}
-        cams = {n: c for n, c in model.cameras.items() if n in images}
-        if len(cams) < 2:
-            raise InputError(f"the COLMAP model {colmap_dir} describes {len(cams)} of the images in {images_dir}; "
-                             "give the model of these images")
-        return SurveyCameras(cams, np.asarray(model.points), np.asarray(model.colors), str(images_dir), "colmap",
-                             time.perf_counter() - t0)
-    from oscd_core.recon.sfm import SfMConfig, run_sfm
-
-    model = run_sfm(images_dir, workdir, SfMConfig.preset(sfm_preset))
-    return SurveyCameras(dict(model.cameras), np.asarray(model.points), np.asarray(model.colors),
-                         str(model.images_dir or images_dir), "sfm", model.seconds)
-
-
-def _survey_images(cams: SurveyCameras) -> tuple[list[str], list[np.ndarray], list[Camera]]:
-    names = cams.names
-    images = [read_image(Path(cams.images_dir) / n) for n in names]
-    return names, images, [cams.cameras[n] for n in names]
-
-
-def train_reference_scene(cams: SurveyCameras, train_preset: str | Mapping = "cpu"):
+def train_reference_scene(cams: ReferenceCameras, train_preset: str | Mapping = "cpu"):
     """Step 2: the reference 3DGS trained on the reference images (a TrainResult).
 
     train_preset: a TrainConfig preset name or {"preset": name, **overrides}."""
-    from oscd_core.recon.train import TrainConfig, train_reference
+    from oscd_core.recon.train import TrainConfig
 
     spec = {"preset": train_preset} if isinstance(train_preset, str) else dict(train_preset)
     config = _with_overrides(TrainConfig.preset(spec.pop("preset", "cpu")), spec)
-    _, images, cameras = _survey_images(cams)
-    result = train_reference(images, cameras, cams.points, cams.colors, config=config)
-    result.gaussians = result.gaussians.detach()
+    result = train_gaussians(cams, config)
     log.info("reference 3DGS: %d Gaussians, PSNR train %.2f held-out %s in %.1f s", len(result.gaussians),
              result.psnr_train, "n/a" if result.psnr_heldout is None else f"{result.psnr_heldout:.2f}",
              result.seconds)
     return result
 
 
-def build_reference_pose_index(cams: SurveyCameras, pose_preset: str = "cpu"):
+def build_reference_pose_index(cams: ReferenceCameras, pose_preset: str = "cpu"):
     """Step 3: the pose index (XFeat + triangulation) of the reference images."""
-    from oscd_core.pose import PoseConfig, build_pose_index
-
-    names, images, cameras = _survey_images(cams)
-    return build_pose_index(images, cameras, PoseConfig.preset(pose_preset), names=names)
+    return build_index(cams, pose_preset)
 
 
-def commit_reference(site, train, index, cams: SurveyCameras, flow_run_id: str | None, cfg_hash: str,
+def commit_reference(site, train, index, cams: ReferenceCameras, flow_run_id: str | None, cfg_hash: str,
                      timings: Mapping[str, float] | None = None) -> str:
     """Step 4: one commit of the reference scene + pose index, tagged round-000."""
     if 0 in site.completed_rounds():
@@ -450,44 +372,17 @@ def refine_round(site, snapshot: str, outcome: OnlineOutcome, config: RoundConfi
     return {str(k): _fit_mask(v, (h, w)) for k, v in masks.items()}
 
 
-def mask_scores(pred: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
-    """(IoU, F1) of the change class of one image (METHOD.md §6); 1.0 when both are empty."""
-    pred, gt = np.asarray(pred, bool), np.asarray(gt, bool)
-    tp = float(np.logical_and(pred, gt).sum())
-    fp = float(np.logical_and(pred, ~gt).sum())
-    fn = float(np.logical_and(~pred, gt).sum())
-    if tp + fp + fn == 0:
-        return 1.0, 1.0
-    return tp / (tp + fp + fn), 2 * tp / (2 * tp + fp + fn)
-
-
-def read_mask(path: str | Path, shape: tuple[int, int]) -> np.ndarray:
-    m = read_image(path).mean(-1) > 0.5
-    if m.shape != tuple(shape):
-        raise InputError(f"ground-truth mask {path} is {m.shape[1]}x{m.shape[0]}, frames are {shape[1]}x{shape[0]}")
-    return m
-
-
-def evaluate_masks(masks: Mapping[str, np.ndarray], names: Sequence[str], gt_dir: str | None,
-                   shape: tuple[int, int]) -> dict[str, Any]:
-    """Per-image mean IoU/F1 against GT masks of the same basename (missing mask = all zero)."""
+def score_round(masks: Mapping[str, np.ndarray], gt_dir: str | None) -> dict[str, Any]:
+    """Mean IoU/F1 of a round's masks against the GT masks of `gt_dir` (by stem), scored by
+    `oscd_core.metrics.evaluate_masks`: every GT mask counts, a frame without a mask is empty."""
     if not gt_dir or not Path(gt_dir).is_dir():
         return {}
-    gts = {p.stem: p for p in list_images(gt_dir)}
-    ious, f1s, per = [], [], {}
-    for n in names:
-        gt_path = gts.get(Path(n).stem)
-        if gt_path is None:
-            continue
-        pred = masks.get(n)
-        pred = np.zeros(shape, bool) if pred is None else pred
-        iou, f1 = mask_scores(pred, read_mask(gt_path, shape))
-        ious.append(iou)
-        f1s.append(f1)
-        per[n] = {"iou": iou, "f1": f1}
-    if not ious:
+    gt = load_gt_masks(gt_dir)
+    if not gt:
         return {}
-    return {"miou": float(np.mean(ious)), "f1": float(np.mean(f1s)), "evaluated": len(ious), "per_frame": per}
+    s = evaluate_masks(masks, gt)
+    return {"miou": s["miou"], "f1": s["f1"], "evaluated": s["n_images"],
+            "per_frame": {n: {"iou": v["iou"], "f1": v["f1"]} for n, v in s["per_image"].items()}}
 
 
 def commit_round(site, round: int, outcome: OnlineOutcome, refined: Mapping[str, np.ndarray],
@@ -500,7 +395,6 @@ def commit_round(site, round: int, outcome: OnlineOutcome, refined: Mapping[str,
     view = site.view()
     stored = view.frames(round)["names"].tolist()
     h, w = view.round_info(round).image_size
-    shape = (h, w)
     missing = [n for n in stored if n not in refined]
     if missing:
         log.warning("round %d: no refined mask for %d frame(s) (%s); keeping their online masks", round,
@@ -510,8 +404,8 @@ def commit_round(site, round: int, outcome: OnlineOutcome, refined: Mapping[str,
     online = {n: view.masks(round, i, "online") for i, n in enumerate(stored)}
     metrics: dict[str, Any] = {"frames": len(stored), "localised": outcome.localised,
                                "inputs": {"frames_dir": source.folder, "gt_dir": source.gt_dir}}
-    scores_online = evaluate_masks(online, stored, source.gt_dir, shape)
-    scores_refined = evaluate_masks(dict(zip(stored, block)), stored, source.gt_dir, shape)
+    scores_online = score_round(online, source.gt_dir)
+    scores_refined = score_round(dict(zip(stored, block)), source.gt_dir)
     if scores_refined:
         metrics.update({"f1": scores_refined["f1"], "miou": scores_refined["miou"],
                         "f1_online": scores_online["f1"], "miou_online": scores_online["miou"],

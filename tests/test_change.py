@@ -346,7 +346,8 @@ def tiny_sites(tmp_path_factory):
     """The `tiny` site and a round of the same site with only distractors (light moved,
     exposure/white balance/gamma, noise); the reference (3DGS trained on the GT
     reference poses + pose index) is built once, in a tmp dir, and serves both."""
-    from oscd_core.change import SceneLayout, build_reference
+    from oscd_core.change import SceneLayout
+    from oscd_core.recon.reference import build_reference
     from oscd_core.pose import PoseConfig
     from oscd_core.recon.train import TrainConfig
     from oscd_core.synthetic import cached_site, get_preset
@@ -360,15 +361,16 @@ def tiny_sites(tmp_path_factory):
     dis = cached_site(dcfg, 1)
     ref_a = (site / "reference_scene" / "images" / "ref_0000.png").read_bytes()
     assert ref_a == (dis / "reference_scene" / "images" / "ref_0000.png").read_bytes()  # same reference capture
-    tc = TrainConfig.preset("test", iterations=300, max_side=160, holdout_every=0)
-    ref, index = build_reference(SceneLayout.from_dir(site), tmp_path_factory.mktemp("tiny_reference"), "cpu",
-                                 train_config=tc, pose_config=PoseConfig.preset("cpu"), init_scale=0.5)
+    tc = TrainConfig.preset("test", iterations=300, max_side=160, holdout_every=0, init_scale=0.5)
+    lay = SceneLayout.from_dir(site)
+    ref, index = build_reference(lay.reference_images, tmp_path_factory.mktemp("tiny_reference"), lay.reference_model,
+                                 train=tc, pose=PoseConfig.preset("cpu"), progress=False)
     return site, dis, ref, index
 
 
 def _run_round(site, ref, index, cfg):
-    from oscd_core.change import SceneLayout, load_gt_masks
-    from oscd_core.change.scene import inference_camera
+    from oscd_core.change import SceneLayout, inference_camera
+    from oscd_core.io import load_gt_masks
 
     lay = SceneLayout.from_dir(site)
     det = OnlineDetector(ref, index, cfg)

@@ -46,16 +46,30 @@ def test_check_image_folder_errors(tmp_path):
 
 
 def test_mask_scores():
-    from tasks.steps import mask_scores
+    from oscd_core.metrics import confusion, iou_f1
 
     a = np.zeros((4, 4), bool)
-    assert mask_scores(a, a) == (1.0, 1.0)
+    assert iou_f1(*confusion(a, a)) == (1.0, 1.0)
     b = a.copy()
     b[:2] = True
     c = a.copy()
     c[:1] = True
-    iou, f1 = mask_scores(c, b)
+    iou, f1 = iou_f1(*confusion(c, b))
     assert iou == pytest.approx(0.5) and f1 == pytest.approx(2 / 3)
+
+
+def test_round_scoring_counts_a_missing_frame_as_empty(tmp_path):
+    """`oscd round run` scores as `oscd detect`: a GT frame without a mask is an empty mask."""
+    from PIL import Image
+
+    from tasks.steps import score_round
+
+    gt = np.zeros((4, 4), np.uint8)
+    gt[:2] = 255
+    for n in ("a", "b"):
+        Image.fromarray(gt).save(tmp_path / f"{n}.png")
+    s = score_round({"a": gt > 0}, str(tmp_path))
+    assert s["evaluated"] == 2 and s["per_frame"]["b"]["f1"] == 0.0 and s["f1"] == pytest.approx(0.5)
 
 
 # ---------------------------------------------------------------------------------------

@@ -79,15 +79,17 @@ def _config(preset: str, iters: int | None, feature: str | None, keep_cues: bool
     return cfg
 
 
-def train_config(preset: str, iterations: int | None = None):
+def train_config(preset: str, iterations: int | None = None, init_scale: float | None = None):
     """The 3DGS training settings of the reference: a named preset, optionally with a
-    shorter schedule (densification over the first 3/4, every 50 iterations)."""
+    shorter schedule (densification over the first 3/4, every 50 iterations) and another
+    initial Gaussian size."""
     from oscd_core.recon.train import TrainConfig
 
-    if iterations is None:
-        return preset
-    return TrainConfig.preset(preset, iterations=iterations, densify_from=min(100, iterations // 4),
-                              densify_until=iterations * 3 // 4, densify_every=50)
+    over = {} if init_scale is None else {"init_scale": init_scale}
+    if iterations is not None:
+        over.update(iterations=iterations, densify_from=min(100, iterations // 4),
+                    densify_until=iterations * 3 // 4, densify_every=50)
+    return TrainConfig.preset(preset, **over)
 
 
 MASK_RULES = ("fused", "fused_cue")
@@ -98,8 +100,9 @@ def run_detect(scene: Path, out: Path, preset: str = "cpu", iters: int | None = 
                gt_poses: bool = False, refine_steps: int | None = None, train_iters: int | None = None,
                init_scale: float | None = None, cue: dict | None = None, mask_rule: str | None = None) -> dict:
     """The body of `oscd detect` (a plain function the flows can call)."""
-    from oscd_core.change import OnlineDetector, SceneLayout, build_reference, detect_online, frames_from_folder
-    from oscd_core.change.scene import inference_camera, load_gt_masks
+    from oscd_core.change import OnlineDetector, SceneLayout, detect_online, frames_from_folder, inference_camera
+    from oscd_core.io import load_gt_masks
+    from oscd_core.recon.reference import build_reference
 
     cfg = _config(preset, iters, feature, cue=cue)
     if mask_rule is not None:
@@ -109,8 +112,9 @@ def run_detect(scene: Path, out: Path, preset: str = "cpu", iters: int | None = 
     layout = SceneLayout.from_dir(scene, colmap, use_gt_poses=gt_poses)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    ref, index = build_reference(layout, out / "cache", preset, reference_ply,
-                                 train_config(train_preset or preset, train_iters), cfg.pose, init_scale=init_scale)
+    ref, index = build_reference(layout.reference_images, out / "cache", layout.reference_model, sfm=preset,
+                                 train=train_config(train_preset or preset, train_iters, init_scale), pose=cfg.pose,
+                                 reference_ply=reference_ply)
     setup_s = time.perf_counter() - t0
     intr = inference_camera(layout, ref.cameras)
     det = OnlineDetector(ref, index, cfg)
@@ -179,18 +183,19 @@ def _time_fusion(state, n_steps: int, backend: str) -> tuple[float, float, float
 def bench_scene(scene: Path, cache: Path, preset: str, train_preset: str, refine_steps: int, offline_steps: int,
                 speed_steps: int, feature: str | None, train_iters: int | None = None,
                 init_scale: float | None = None, cue: dict | None = None) -> dict:
-    from oscd_core.change import OnlineDetector, SceneLayout, baselines, build_reference, frames_from_folder
+    from oscd_core.change import OnlineDetector, SceneLayout, baselines, frames_from_folder, inference_camera
     from oscd_core.change.fusion import optimise
     from oscd_core.change.online import MODULES, replay_online
     from oscd_core.change.representation import ChangeState
-    from oscd_core.change.scene import inference_camera, load_gt_masks
+    from oscd_core.io import load_gt_masks
     from oscd_core.metrics import timing_summary
+    from oscd_core.recon.reference import build_reference
 
     layout = SceneLayout.from_dir(scene, use_gt_poses=True)
     cfg = _config(preset, 16, feature, keep_cues=True, cue=cue)
     t0 = time.perf_counter()
-    ref, index = build_reference(layout, cache / scene.name, preset, None, train_config(train_preset, train_iters),
-                                 cfg.pose, init_scale=init_scale)
+    ref, index = build_reference(layout.reference_images, cache / scene.name, layout.reference_model, sfm=preset,
+                                 train=train_config(train_preset, train_iters, init_scale), pose=cfg.pose)
     setup_s = time.perf_counter() - t0
     gt = load_gt_masks(layout.gt_masks)
     intr = inference_camera(layout, ref.cameras)

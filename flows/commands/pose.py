@@ -202,7 +202,7 @@ def pycolmap_anchor(sfm_work: Path, ds: PoseDataset, pairs: list[tuple[str, str]
 
 def bench_dataset(ds: PoseDataset, work: Path, preset: str, anchor: bool = True) -> list[dict]:
     """Run one dataset: our localiser and the pycolmap anchor. Returns two rows."""
-    from oscd_core.features import load_image
+    from oscd_core.io import read_image
     from oscd_core.pose import Localiser, PoseConfig, build_pose_index
     from oscd_core.recon.sfm import SfMConfig, run_sfm
 
@@ -219,7 +219,7 @@ def bench_dataset(ds: PoseDataset, work: Path, preset: str, anchor: bool = True)
     q_names = sorted(ds.query_gt)
     sizes = set()
     for n in q_names:
-        img = load_image(ds.query_dir / n)   # decoding is not part of the per-frame time
+        img = read_image(ds.query_dir / n)   # decoding is not part of the per-frame time
         sizes.add(f"{img.shape[1]}x{img.shape[0]}")
         res = loc.localise(img, ds.query_gt[n])
         ms.append(sum(res.timings_ms.values()))

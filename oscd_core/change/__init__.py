@@ -9,9 +9,9 @@ from .cues import ChangeCues, compute_cues, get_dense_features
 from .online import (FrameResult, OnlineDetector, UnreadableFrame, detect_offline, detect_online,
                      frames_from_folder, replay_online)
 from .representation import ChangeState, ChangeView, ssf_loss
-from .scene import ReferenceScene, SceneLayout, build_reference, load_gt_masks
+from .scene import SceneLayout, inference_camera
 
 __all__ = ["BaselineConfig", "ChangeConfig", "ChangeCues", "ChangeState", "ChangeView", "CueConfig", "FrameResult",
-           "FusionConfig", "OnlineDetector", "ReferenceScene", "SceneLayout", "UnreadableFrame", "build_reference",
-           "compute_cues", "detect_offline", "detect_online", "frames_from_folder", "get_dense_features",
-           "load_gt_masks", "replay_online", "ssf_loss"]
+           "FusionConfig", "OnlineDetector", "SceneLayout", "UnreadableFrame", "compute_cues", "detect_offline",
+           "detect_online", "frames_from_folder", "get_dense_features", "inference_camera", "replay_online",
+           "ssf_loss"]

@@ -19,7 +19,7 @@ import torch
 from tqdm.auto import tqdm
 
 from ..camera import Camera
-from ..features import load_image
+from ..io import read_image
 from ..gaussians import Gaussians
 from .config import BaselineConfig, ChangeConfig, resolve_config
 from .cues import ChangeCues, compute_cues, get_dense_features
@@ -112,7 +112,7 @@ def nearest_masks(images: dict[str, np.ndarray], cameras: dict[str, Camera], ref
     for name, img in images.items():
         ref = nearest_reference(cameras[name], ref_cameras)
         ri = ref_images[ref]
-        ri = load_image(ri) if isinstance(ri, (str, Path)) else np.asarray(ri, np.float32)
+        ri = read_image(ri) if isinstance(ri, (str, Path)) else np.asarray(ri, np.float32)
         h, w = img.shape[:2]
         if ri.shape[:2] != (h, w):
             ri = cv2.resize(ri, (w, h), interpolation=cv2.INTER_AREA)

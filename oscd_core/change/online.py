@@ -23,15 +23,15 @@ import numpy as np
 import torch
 
 from ..camera import Camera, Frame
-from ..features import load_image
 from ..gaussians import Gaussians
+from ..io import is_image, read_image
 from ..pose import Localiser
+from ..recon.reference import ReferenceScene
 from ..render import BlendWeights, blend_weights
 from .config import ChangeConfig, resolve_config
 from .cues import ChangeCues, compute_cues, get_dense_features
 from .fusion import fuse_frame, optimise
 from .representation import ChangeState, ChangeView
-from .scene import IMAGE_SUFFIXES, ReferenceScene
 
 log = logging.getLogger(__name__)
 
@@ -289,10 +289,6 @@ class UnreadableFrame:
     image: None = None
 
 
-def _is_image(p: Path) -> bool:
-    return p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")
-
-
 def frames_from_folder(path: str | Path, camera: Camera | dict[str, Camera], watch: bool = False,
                        stop_marker: str = "DONE", timeout: float | None = 60.0, poll_s: float = 0.2
                        ) -> Iterator[Frame | UnreadableFrame]:
@@ -321,7 +317,7 @@ def frames_from_folder(path: str | Path, camera: Camera | dict[str, Camera], wat
         ready = []
         if folder.is_dir():
             for p in sorted(folder.iterdir()):
-                if p.name in seen or not _is_image(p):
+                if p.name in seen or not is_image(p):
                     continue
                 if watch:
                     size = p.stat().st_size
@@ -338,7 +334,7 @@ def frames_from_folder(path: str | Path, camera: Camera | dict[str, Camera], wat
                 yield UnreadableFrame(p.stem, Camera(1, 1, 0, 0, 1, 1), str(exc))
                 continue
             try:
-                yield Frame(load_image(p), cam, p.stem)
+                yield Frame(read_image(p), cam, p.stem)
             except Exception as exc:
                 log.warning("unreadable frame %s: %s", p, exc)
                 yield UnreadableFrame(p.stem, cam, str(exc))
@@ -346,7 +342,7 @@ def frames_from_folder(path: str | Path, camera: Camera | dict[str, Camera], wat
             return
         if (folder / stop_marker).exists() and not ready:
             # one last look for images that were still being written
-            pending = [p for p in folder.iterdir() if _is_image(p) and p.name not in seen]
+            pending = [p for p in folder.iterdir() if is_image(p) and p.name not in seen]
             if not pending:
                 return
         if timeout is not None and time.monotonic() - last_new > timeout:

@@ -21,11 +21,9 @@ from tqdm.auto import tqdm
 from ..camera import ColmapModel, read_colmap_model, undistort_colmap_model
 from ..errors import InputError, ReconstructionError
 from ..config import preset_values
+from ..io import list_images
 
 log = logging.getLogger(__name__)
-
-IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff"}
-
 
 class SfMConfig(BaseModel):
     """Settings of the pycolmap SfM stage."""
@@ -67,10 +65,6 @@ class SfMModel(ColmapModel):
     seconds: float = 0.0
 
 
-def list_images(images_dir: Path) -> list[str]:
-    return sorted(p.name for p in images_dir.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
-
-
 @contextmanager
 def _colmap_log_level(level: int):
     import pycolmap
@@ -94,7 +88,7 @@ def run_sfm(images_dir: str | Path, workdir: str | Path, config: SfMConfig | Non
     images_dir, workdir = Path(images_dir), Path(workdir)
     if not images_dir.is_dir():
         raise InputError(f"image folder not found: {images_dir}")
-    names = list_images(images_dir)
+    names = [p.name for p in list_images(images_dir)]
     if not names:
         raise ReconstructionError(f"no images (jpg/png/tif) in {images_dir}: nothing to reconstruct")
     if len(names) < config.min_registered:

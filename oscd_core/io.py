@@ -1,0 +1,101 @@
+"""Reading the project's inputs from disk: image folders, images, GT masks, COLMAP models
+(ARCHITECTURE.md, "Data on disk"). Every stage reads through here, so there is one policy.
+
+EXIF policy: the orientation tag is NOT applied. pycolmap/COLMAP read the stored pixels
+as they are, so a photo rotated by its EXIF tag would otherwise mismatch its camera.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, UnidentifiedImageError
+
+from .camera import ColmapModel, read_colmap_model as _read_colmap_model
+from .errors import InputError
+
+log = logging.getLogger(__name__)
+
+#: suffixes (lower case) of the files taken as images
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+_NP_REPR = re.compile(r"np\.float(?:64|32)\(([^()]*)\)")
+
+
+def is_image(path: str | Path) -> bool:
+    """An image file by its suffix (hidden files are not images)."""
+    p = Path(path)
+    return p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith(".")
+
+
+def list_images(folder: str | Path) -> list[Path]:
+    """The image files of a folder, sorted by name."""
+    return sorted(p for p in Path(folder).iterdir() if is_image(p))
+
+
+def _decode(path: Path, mode: str) -> np.ndarray:
+    try:
+        with Image.open(path) as im:
+            im.load()  # decodes fully: a truncated file raises here
+            return np.asarray(im.convert(mode))  # no ImageOps.exif_transpose: stored pixels, as COLMAP
+    except FileNotFoundError:
+        raise InputError(f"cannot read image {path}: no such file") from None
+    except (OSError, UnidentifiedImageError, ValueError, SyntaxError) as exc:
+        raise InputError(f"cannot read image {path}: {exc}; replace or remove the file") from None
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """H×W×3 float32 RGB in [0, 1], EXIF orientation not applied; InputError for a
+    missing, unreadable, corrupt or truncated file."""
+    return _decode(Path(path), "RGB").astype(np.float32) / 255.0
+
+
+def image_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) of an image, after checking the whole file decodes."""
+    im = _decode(Path(path), "RGB")
+    return im.shape[1], im.shape[0]
+
+
+def read_mask(path: str | Path, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """A binary mask image (grey level > 127 = changed) as H×W bool; InputError when
+    `shape` (H, W) is given and differs."""
+    m = _decode(Path(path), "L") > 127
+    if shape is not None and m.shape != tuple(shape):
+        raise InputError(f"ground-truth mask {path} is {m.shape[1]}x{m.shape[0]}, frames are "
+                         f"{shape[1]}x{shape[0]}; give masks of the frames' size")
+    return m
+
+
+def load_gt_masks(folder: str | Path) -> dict[str, np.ndarray]:
+    """GT masks of a folder by image stem (unreadable files are logged and skipped)."""
+    out = {}
+    for p in list_images(folder):
+        try:
+            out[p.stem] = read_mask(p)
+        except InputError as exc:
+            log.warning("%s: skipped", exc)
+    return out
+
+
+def read_colmap_model(path: str | Path, scratch: str | Path | None = None) -> ColmapModel:
+    """A COLMAP model folder (.bin or .txt), tolerating text models whose numbers were
+    written as `np.float64(x)` (numpy ≥ 2 repr): those are cleaned into `scratch`
+    (default: a hidden folder beside the model) and read from there."""
+    path = Path(path)
+    try:
+        return _read_colmap_model(path)
+    except InputError:
+        txt = path / "images.txt"
+        if not txt.is_file() or "np.float" not in txt.read_text()[:4000]:
+            raise
+    dst = Path(scratch) if scratch is not None else path.parent / f".{path.name}.clean"
+    dst.mkdir(parents=True, exist_ok=True)
+    for f in path.iterdir():
+        if f.suffix == ".txt":
+            (dst / f.name).write_text(_NP_REPR.sub(r"\1", f.read_text()))
+    log.warning("%s: numbers written as np.float64(...); read a cleaned copy in %s", path, dst)
+    model = _read_colmap_model(dst)
+    model.path = path
+    return model
