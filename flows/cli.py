@@ -1,8 +1,9 @@
 """The `oscd` command line (typer).
 
 Each command group lives in its own module under `flows/commands/` and registers
-itself here. Every error a user can cause is an `OscdError`: it is printed as one
-line and the process exits with status 2, never with a traceback.
+itself here. Every error a user can cause — an `OscdError`, or a usage error (unknown
+command or option, missing argument) — is printed as one line and the process exits
+with status 2, never with a traceback.
 """
 
 from __future__ import annotations
@@ -11,7 +12,9 @@ import importlib
 import logging
 import os
 import sys
+from importlib import metadata
 
+import click
 import typer
 
 from oscd_core.errors import OscdError
@@ -32,13 +35,47 @@ COMMAND_MODULES = [
 ]
 
 for _name in COMMAND_MODULES:
+    importlib.import_module(_name).register(app, bench_app)
+
+
+def _version() -> str:
     try:
-        _mod = importlib.import_module(_name)
-    except ModuleNotFoundError as exc:  # a command module not written yet
-        if exc.name != _name:
-            raise
-        continue
-    _mod.register(app, bench_app)
+        return metadata.version("oscd")
+    except metadata.PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        typer.echo(f"oscd {_version()}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", is_eager=True, callback=_print_version,
+                                       help="print the version and exit")) -> None:
+    """oscd: online scene change detection on 3D Gaussian Splatting."""
+
+
+def _click_errors() -> tuple[type, ...]:
+    """The usage-error classes: click's, and the copy of click that typer ≥ 0.2x vendors."""
+    classes: list[type] = [click.ClickException]
+    try:
+        from typer._click.exceptions import ClickException as TyperClickException
+        classes.append(TyperClickException)
+    except ImportError:
+        pass
+    return tuple(classes)
+
+
+def _abort_errors() -> tuple[type, ...]:
+    classes: list[type] = [click.exceptions.Abort, typer.Abort]
+    try:
+        from typer._click.exceptions import Abort as TyperAbort
+        classes.append(TyperAbort)
+    except ImportError:
+        pass
+    return tuple(classes)
 
 
 def _setup_logging() -> None:
@@ -54,20 +91,21 @@ def main() -> None:
     _setup_logging()
     tune_allocator()
     try:
-        app(standalone_mode=False)
+        code = app(standalone_mode=False)
     except OscdError as exc:
         typer.secho(f"error: {exc}", err=True, fg=typer.colors.RED)
         sys.exit(2)
-    except typer.Abort:
+    except _abort_errors():
         typer.secho("aborted", err=True)
         sys.exit(130)
-    except Exception as exc:  # click usage errors arrive as ClickException
-        import click
-
-        if isinstance(exc, click.ClickException):
+    except _click_errors() as exc:   # usage errors: unknown command/option, missing argument
+        if type(exc).__name__ == "NoArgsIsHelpError":
             exc.show()
             sys.exit(exc.exit_code)
-        raise
+        typer.secho(f"error: {exc.format_message()} (see oscd --help)", err=True, fg=typer.colors.RED)
+        sys.exit(2 if getattr(exc, "exit_code", 2) else 0)
+    if isinstance(code, int) and code:
+        sys.exit(code)
 
 
 if __name__ == "__main__":

@@ -114,9 +114,6 @@ class FeatureExtractor(ABC):
     def dense(self, image) -> torch.Tensor:
         """Dense descriptor map of one image, h×w×C (channels last), covering the whole image."""
 
-    def dense_descriptors(self, image) -> torch.Tensor:
-        return self.dense(image)
-
 
 _MODEL_CACHE: dict[str, torch.nn.Module] = {}
 _MODEL_LOCK = threading.Lock()
@@ -238,11 +235,6 @@ def get_extractor(config: FeatureConfig | str | None = None) -> FeatureExtractor
                              f"choose one of {sorted(EXTRACTORS)}") from None
         _EXTRACTOR_CACHE[key] = cls(config)
     return _EXTRACTOR_CACHE[key]
-
-
-def dense_descriptors(image, config: FeatureConfig | None = None) -> torch.Tensor:
-    """The default dense feature cue input: XFeat's h×w×64 descriptor map of `image`."""
-    return get_extractor(config).dense(image)
 
 
 def mutual_nn_matches(desc_a, desc_b, min_cossim: float = 0.82) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

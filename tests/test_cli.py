@@ -160,6 +160,22 @@ def test_cue_and_mask_rule_option_errors_and_overrides(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+@pytest.mark.parametrize("args, needle", [
+    (("bogus",), "No such command 'bogus'"),
+    (("detect", "--bogus"), "No such option: --bogus"),
+    (("history",), "Missing argument 'site'"),
+    (("round", "show", "s1"), "Missing argument"),
+])
+def test_usage_errors_are_one_line_and_exit_2(args, needle, capsys):
+    code, _, err = oscd(*args, capsys=capsys)
+    assert_user_error(code, err, needle)
+
+
+def test_version(capsys):
+    code, out, _ = oscd("--version", capsys=capsys)
+    assert code == 0 and out.startswith("oscd ")
+
+
 def test_user_error_in_a_fresh_process_has_no_traceback(tmp_path):
     env = {**os.environ, "OSCD_STORE": str(tmp_path / "campaign")}
     p = subprocess.run([sys.executable, "-m", "flows.cli", "history", "nowhere"], cwd=REPO, env=env,

@@ -95,10 +95,8 @@ def scene_dataset(scene: Path, work: Path | None = None) -> PoseDataset:
 
 
 def dev_suite_datasets(cache_dir: Path | None, work: Path) -> list[PoseDataset]:
-    try:
-        from oscd_core.synthetic import dev_suite
-    except ImportError as exc:
-        raise InputError(f"the synthetic dev suite is not available yet ({exc})") from exc
+    from oscd_core.synthetic import dev_suite
+
     return [scene_dataset(Path(p), work) for p in dev_suite(cache_dir=cache_dir)]
 
 

@@ -32,10 +32,6 @@ def gsplat_available() -> bool:
     return True
 
 
-def default_backend(device: torch.device | str) -> str:
-    return "gsplat" if torch.device(device).type == "cuda" and gsplat_available() else "torch"
-
-
 def rasterize(gaussians: Gaussians, camera: Camera, *, backend: str = "torch",
               sh_degree: int | None = None, background: torch.Tensor | None = None,
               override_color: torch.Tensor | None = None, near: float = 0.01) -> RenderOutput:
@@ -73,5 +69,5 @@ def blend_weights(gaussians: Gaussians, camera: Camera, min_weight: float = 0.0,
     return blend_weights_packed(gaussians, camera, min_weight, near)
 
 
-__all__ = ["rasterize", "blend_weights", "BlendWeights", "RenderOutput", "BACKENDS", "default_backend",
+__all__ = ["rasterize", "blend_weights", "BlendWeights", "RenderOutput", "BACKENDS",
            "gsplat_available"]
