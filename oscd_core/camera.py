@@ -276,3 +276,9 @@ def similarity_align(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarra
     s = float(np.trace(np.diag(S) @ D) / var_s)
     t = mu_d - s * R @ mu_s
     return s, R, t
+
+
+def scene_extent(cameras) -> float:
+    """3DGS's 'cameras extent': 1.1 × the largest camera-centre distance from their mean."""
+    c = np.stack([cam.center for cam in cameras])
+    return float(1.1 * max(np.linalg.norm(c - c.mean(0), axis=1).max(), 1e-3))

@@ -32,7 +32,7 @@ class FeatureConfig(BaseModel):
     """Settings of the local/dense feature extractor."""
 
     extractor: str = "xfeat"
-    device: Literal["auto", "cpu", "cuda"] = "auto"
+    device: Literal["cpu", "cuda"] = Field("cpu", description="where XFeat runs")
     top_k: int = Field(4096, description="keypoints kept per image (best detection scores)")
     detection_threshold: float = Field(0.05, description="XFeat heatmap threshold of its NMS")
     max_side: int = Field(800, description="images are downscaled so their longer side is at most this")
@@ -120,11 +120,9 @@ _MODEL_LOCK = threading.Lock()
 
 
 def _resolve_device(device: str) -> torch.device:
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    """The extractor's device; InputError before any CUDA call when CUDA is asked for and absent."""
     if device == "cuda" and not torch.cuda.is_available():
-        log.warning("CUDA requested for features but not available; using the CPU")
-        return torch.device("cpu")
+        raise InputError("XFeat asks for device 'cuda' but CUDA is not available here; use the cpu preset")
     return torch.device(device)
 
 

@@ -21,7 +21,7 @@ log = logging.getLogger(__name__)
 
 #: suffixes (lower case) of the files taken as images
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-_NP_REPR = re.compile(r"np\.float(?:64|32)\(([^()]*)\)")
+_NP_REPR = re.compile(r"np\.(?:float|int)\d*\(([^()]*)\)")
 
 
 def is_image(path: str | Path) -> bool:
@@ -88,7 +88,7 @@ def read_colmap_model(path: str | Path, scratch: str | Path | None = None) -> Co
         return _read_colmap_model(path)
     except InputError:
         txt = path / "images.txt"
-        if not txt.is_file() or "np.float" not in txt.read_text()[:4000]:
+        if not txt.is_file() or "np." not in txt.read_text()[:4000]:
             raise
     dst = Path(scratch) if scratch is not None else path.parent / f".{path.name}.clean"
     dst.mkdir(parents=True, exist_ok=True)

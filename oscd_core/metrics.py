@@ -11,7 +11,9 @@ from __future__ import annotations
 
 from typing import Mapping
 
+import kornia
 import numpy as np
+import torch
 
 
 def confusion(pred: np.ndarray, gt: np.ndarray) -> tuple[int, int, int]:
@@ -72,19 +74,25 @@ def mean_scores(scores: list[dict], keys=("miou", "f1")) -> dict[str, float]:
 # ---------------------------------------------------------------------------------------
 # image metrics
 # ---------------------------------------------------------------------------------------
-def psnr(a: np.ndarray, b: np.ndarray, max_val: float = 1.0) -> float:
+def psnr(a, b, max_val: float = 1.0) -> float:
+    """PSNR (dB) of two images (arrays or tensors, any device), computed in float64."""
+    a, b = (x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else x for x in (a, b))
     mse = float(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2))
     return float("inf") if mse == 0 else 10.0 * np.log10(max_val ** 2 / mse)
 
 
-def ssim(a: np.ndarray, b: np.ndarray, window: int = 11) -> float:
-    """Mean SSIM of two H×W×3 images in [0, 1] (Gaussian window σ = 1.5, kornia)."""
-    import kornia
-    import torch
+def ssim_map(a: torch.Tensor, b: torch.Tensor, window: int = 11) -> torch.Tensor:
+    """Per-pixel SSIM (H×W, mean over channels) of two 1×3×H×W images in [0, 1]: Gaussian
+    window σ = 1.5, 'same' padding (kornia). The change cues and `ssim` use it; the 3DGS
+    training loss keeps the reference implementation's zero-padded SSIM (`recon.losses`)."""
+    return kornia.metrics.ssim(a, b, window, max_val=1.0, padding="same").mean(1)[0]
 
+
+def ssim(a: np.ndarray, b: np.ndarray, window: int = 11) -> float:
+    """Mean SSIM of two H×W×3 images in [0, 1] (`ssim_map` averaged)."""
     ta = torch.from_numpy(np.ascontiguousarray(a, np.float32)).permute(2, 0, 1)[None]
     tb = torch.from_numpy(np.ascontiguousarray(b, np.float32)).permute(2, 0, 1)[None]
-    return float(kornia.metrics.ssim(ta, tb, window, max_val=1.0).mean())
+    return float(ssim_map(ta, tb, window).mean())
 
 
 def timing_summary(timings: list[dict[str, float]], modules) -> dict[str, float]:

@@ -20,6 +20,7 @@ from typing import Optional
 
 import typer
 
+from oscd_core.config import apply_overrides, parse_assignments
 from oscd_core.errors import InputError, OscdError, StoreError
 
 log = logging.getLogger(__name__)
@@ -117,17 +118,22 @@ def _echo_json(obj, path: Optional[Path] = None) -> None:
         typer.echo(text)
 
 
-def preset_arg(value: str, what: str):
-    """A preset name, or a JSON object {"preset": name, **overrides} (nested fields allowed)."""
-    if not value.lstrip().startswith("{"):
-        return value
-    try:
-        spec = json.loads(value)
-    except ValueError as exc:
-        raise InputError(f"--{what}: not a preset name nor valid JSON ({exc})") from None
-    if not isinstance(spec, dict):
-        raise InputError(f"--{what}: give a preset name or a JSON object")
-    return spec
+def preset_spec(preset: str, sets: list[str] | None, model) -> str | dict:
+    """`--PRESET` + `--set KEY=VALUE` options → the flow's parameter (a preset name, or
+    {"preset": name, KEY: VALUE, ...}), validated now so a bad setting fails before the flow."""
+    over = parse_assignments(sets)
+    cfg = apply_overrides(model.preset(preset), over)
+
+    def typed(key: str):   # the validated value ("150" → 150), so the flow's cache key is stable
+        node = cfg
+        for part in key.split("."):
+            node = getattr(node, part)
+        return node.model_dump(mode="json") if hasattr(node, "model_dump") else node
+
+    return {"preset": preset, **{k: typed(k) for k in over}} if over else preset
+
+
+SET_HELP = "override one setting of the preset, SECTION.KEY=VALUE (repeatable)"
 
 
 def _fmt(v, spec=".3f") -> str:
@@ -143,8 +149,9 @@ def site_create(
     images: Path = typer.Option(..., "--images", help="folder of the reference survey's images"),
     colmap: Optional[Path] = typer.Option(None, "--colmap", help="COLMAP model of these images (skips SfM)"),
     title: Optional[str] = typer.Option(None, "--title", help="human-readable site name"),
-    train: str = typer.Option("cpu", "--train", help="3DGS training preset (cpu, gpu, paper, test) or JSON "
-                                                     "'{\"preset\": \"cpu\", \"iterations\": 3000}'"),
+    train: str = typer.Option("cpu", "--train", help="3DGS training preset (cpu, gpu, paper, test)"),
+    sets: Optional[list[str]] = typer.Option(None, "--set", help="override a training setting, KEY=VALUE "
+                                             "(repeatable), e.g. --set iterations=3000"),
     pose: str = typer.Option("cpu", "--pose", help="pose-index preset (cpu, gpu)"),
     sfm: str = typer.Option("cpu", "--sfm", help="SfM preset (cpu, gpu)"),
     dask: Optional[str] = DASK_OPT,
@@ -155,7 +162,10 @@ def site_create(
     from storage.schema import check_name
     from tasks.steps import check_image_folder
 
+    from oscd_core.recon.train import TrainConfig
+
     root = campaign_root(store)
+    train_spec = preset_spec(train, sets, TrainConfig)
     check_name("site", name)
     check_image_folder(images, "reference images", min_images=3)
     if colmap is not None and not colmap.is_dir():
@@ -171,7 +181,7 @@ def site_create(
     runner = flows.dask_task_runner(dask)
     survey = flows.reference_survey.with_options(task_runner=runner) if runner else flows.reference_survey
     out = survey(name, str(images.resolve()), root, colmap=str(colmap.resolve()) if colmap else None,
-                                 name=title, sfm=sfm, train=preset_arg(train, "train"), pose=pose)
+                                 name=title, sfm=sfm, train=train_spec, pose=pose)
     typer.echo(f"site {name}: reference survey committed ({out['images']} images, {out['gaussians']} Gaussians, "
                f"PSNR {out['psnr_train']:.2f} dB) in {root}")
 
@@ -211,7 +221,8 @@ def round_run(
     count: Optional[int] = typer.Option(None, "--count", min=1, help="stop after this many frames"),
     timeout: Optional[float] = typer.Option(None, "--timeout", help="--watch: stop after this many s without a new frame (default 60)"),
     gt: Optional[Path] = typer.Option(None, "--gt", help="ground-truth masks (default: ../../gt_mask when present)"),
-    change: str = typer.Option("cpu", "--change", help="change-detection preset (cpu, gpu) or JSON with overrides"),
+    change: str = typer.Option("cpu", "--change", help="change-detection preset (cpu, gpu, paper)"),
+    sets: Optional[list[str]] = typer.Option(None, "--set", help=SET_HELP + ", e.g. --set fusion.n_iter=8"),
     refine_steps: Optional[int] = typer.Option(None, "--refine-steps", help="post-refinement steps"),
     dask: Optional[str] = DASK_OPT,
     store: Optional[str] = STORE_OPT,
@@ -219,6 +230,9 @@ def round_run(
     """Run the next inspection round of a site: online detection → post-refinement → commit + tag."""
     from tasks.steps import check_image_folder, next_round, reference_snapshot, site_camera
 
+    from oscd_core.change import ChangeConfig
+
+    change_spec = preset_spec(change, sets, ChangeConfig)
     root = campaign_root(store)
     s = _open_site(root, site)
     k = next_round(s)
@@ -239,7 +253,7 @@ def round_run(
     run = flows.inspection_round.with_options(task_runner=runner) if runner else flows.inspection_round
     out = run(site, str(images.resolve()), root, watch=watch, stop_marker=stop_marker,
                                  count=count, timeout=timeout, gt=str(gt.resolve()) if gt else None,
-                                 change=preset_arg(change, "change"), refine_steps=refine_steps)
+                                 change=change_spec, refine_steps=refine_steps)
     score = f", F1 {out['f1']:.3f}, mIoU {out['miou']:.3f}" if "f1" in out else ""
     typer.echo(f"site {site}: round {out['round']} committed ({out['frames']} frames, "
                f"{out['localised']} localised{score}), tag round-{out['round']:03d}")
@@ -276,15 +290,6 @@ def round_show(site: str = typer.Argument(...), round: int = typer.Argument(...,
 # ---------------------------------------------------------------------------------------
 # history, retry, export
 # ---------------------------------------------------------------------------------------
-def history_rows(s) -> list[dict]:
-    rows = []
-    for info in s.rounds():
-        m = s.view().round_summary(info.round).metrics if info.frames else {}
-        rows.append({"round": info.round, "status": info.status, "frames": info.frames, "localised": info.localised,
-                     "f1": m.get("f1"), "miou": m.get("miou"), "tag": info.tag, "completed": info.completed})
-    return rows
-
-
 def print_history_table(rows: list[dict], echo=typer.echo) -> None:
     echo(f"{'round':>5s} {'status':10s} {'frames':>6s} {'localised':>9s} {'F1':>6s} {'mIoU':>6s} {'tag':10s} completed")
     for r in rows:
@@ -295,6 +300,8 @@ def print_history_table(rows: list[dict], echo=typer.echo) -> None:
 def history(site: str = typer.Argument(..., help="site id"), as_json: bool = typer.Option(False, "--json"),
             store: Optional[str] = STORE_OPT) -> None:
     """The change history of a site: its rounds (with metrics) and its commits."""
+    from flows.report import history_rows
+
     s = _open_site(campaign_root(store), site)
     rows = history_rows(s)
     commits = s.history()

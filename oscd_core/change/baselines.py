@@ -54,7 +54,8 @@ def mv3dcd_masks(geometry: Gaussians, views: list[ChangeView], cues: dict[str, C
     """Fit one value per Gaussian to the MV3DCD binary masks of all views, render, threshold.
     `images`/`renders` (frames and R_ref at their poses) give the SSIM maps when the cues
     do not carry them."""
-    from .cues import _to_chw, ssim_map
+    from ..metrics import ssim_map
+    from .cues import _to_chw
 
     cfg = resolve_config(config)
     b = cfg.baselines

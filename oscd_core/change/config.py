@@ -3,17 +3,18 @@
 Every constant of the paper or its official code is a named field here: the cue
 weights and SSIM window (§3), the change-value mapping, L_SSF, the Adam steps per
 frame and the past-frame sampling bias (§4), the refinement/offline budgets, and
-the baselines' thresholds (§7). Presets: `cpu` (2-core machine, sparse fusion
-path), `gpu` (CUDA, paper resolution).
+the baselines' thresholds (§7). Presets state their resolved values: `cpu` (the
+default; 2-core machine), `gpu` (paper resolution, XFeat on CUDA), `paper` (the
+paper's exact cues on the CPU). Overrides: `ChangeConfig.preset(name, {"cues.x": v})`.
 """
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal, Mapping
 
 from pydantic import BaseModel, Field
 
-from ..config import preset_values
+from ..config import apply_overrides, preset_values
 from ..pose import PoseConfig
 
 
@@ -32,24 +33,23 @@ class CueConfig(BaseModel):
     texture_sigma: float = Field(0.7, description="'texture': Gaussian pre-smoothing (px) of frame and render, so "
                                  "the render's missing fine detail does not count as new texture")
     texture_eps: float = Field(0.05, description="'texture': log(I + eps) damps dark pixels")
-    pixel_quantile: float | None = Field(None, gt=0.5, le=1.0, description="C_pix is min–max normalised with "
-                                         "this quantile as its max (clipped to [0, 1]), so a handful of extreme "
-                                         "pixels do not set the scale; 1 = plain min–max (the paper); None = 0.98 "
-                                         "for 'texture', 1 for the other cues")
-    pixel_floor: float | None = Field(None, ge=0.0, description="the normaliser's range (quantile − min) is at "
-                                      "least this, in raw C_pix units, so a frame without changes keeps a low cue "
-                                      "instead of having its noise stretched to [0, 1]; 0 = off (the paper); None "
-                                      "= 0.3 for 'texture' (dev suite: change frames 0.17–1.9, median 0.43; "
-                                      "change-free frames 0.14–0.16), 0 for the other cues")
+    pixel_quantile: float = Field(0.98, gt=0.5, le=1.0, description="C_pix is min–max normalised with this "
+                                  "quantile as its max (clipped to [0, 1]), so a handful of extreme pixels do not "
+                                  "set the scale; 1 = plain min–max (the paper)")
+    pixel_floor: float = Field(0.3, ge=0.0, description="the normaliser's range (quantile − min) is at least this, "
+                               "in raw C_pix units, so a frame without changes keeps a low cue instead of having "
+                               "its noise stretched to [0, 1]; 0 = off (the paper). 0.3 suits 'texture' (dev suite: "
+                               "change frames 0.17–1.9, median 0.43; change-free frames 0.14–0.16); set 0 with "
+                               "another pixel_cue")
     l1_weight: float = Field(0.8, description="weight of the mean-over-channels L1 term of C_pix")
     dssim_weight: float = Field(0.2, description="weight of the (1 - SSIM) term of C_pix")
     ssim_window: int = Field(11, description="SSIM Gaussian window size (px)")
     ssim_sigma: float = Field(1.5, description="SSIM Gaussian window sigma (px); kornia's fixed value")
-    feature_floor: float | None = Field(None, ge=0.0, description="C_feat's min–max range is at least this, in raw "
-                                        "Σ_d|f_inf − f_ren| units, so shadows and lighting that shift the features "
-                                        "a little are not stretched to [0, 1] in a change-free frame; 0 = off (the "
-                                        "paper); None = 7 for 'xfeat' with the 'texture' pixel cue (dev suite at "
-                                        "2×: change frames reach 6.4–9.5, change-free frames 4.8–7.3), else 0")
+    feature_floor: float = Field(7.0, ge=0.0, description="C_feat's min–max range is at least this, in raw "
+                                 "Σ_d|f_inf − f_ren| units, so shadows and lighting that shift the features a "
+                                 "little are not stretched to [0, 1] in a change-free frame; 0 = off (the paper). "
+                                 "7 suits 'xfeat' at feature_upsample 2 with the 'texture' cue (dev suite: change "
+                                 "frames reach 6.4–9.5, change-free frames 4.8–7.3); set 0 with 'sam2'")
     feature: str = Field("xfeat", description="dense feature plug-in: 'xfeat', 'sam2' or 'none'")
     feature_weight: float = Field(1.0, description="C = C_pix + feature_weight * C_feat (paper: 1)")
     feature_max_side: int = Field(640, description="images are fed to the feature extractor at most this large")
@@ -60,20 +60,15 @@ class CueConfig(BaseModel):
     sam2_input_size: int = Field(1024, description="square SAM2 input; aspect kept, zero-padded")
     sam2_level: int = Field(-1, description="index into get_image_embeddings' levels (-1: the 256x64x64 one)")
     eps: float = Field(1e-8, description="min-max normalisation epsilon")
-    device: Literal["auto", "cpu", "cuda"] = "auto"
+    device: Literal["cpu", "cuda"] = Field("cpu", description="where the dense feature extractor (XFeat/SAM2) runs")
 
     def pixel_normaliser(self) -> tuple[float, float]:
-        """(quantile, floor) of C_pix's normalisation, defaults by `pixel_cue` filled in."""
-        texture = self.pixel_cue == "texture"
-        q = self.pixel_quantile if self.pixel_quantile is not None else (0.98 if texture else 1.0)
-        floor = self.pixel_floor if self.pixel_floor is not None else (0.3 if texture else 0.0)
-        return q, floor
+        """(quantile, floor) of C_pix's normalisation."""
+        return self.pixel_quantile, self.pixel_floor
 
     def feature_range_floor(self) -> float:
-        """The floor of C_feat's normalisation, the default by `feature` filled in."""
-        if self.feature_floor is not None:
-            return self.feature_floor
-        return 7.0 if self.feature == "xfeat" and self.pixel_cue == "texture" else 0.0
+        """The floor of C_feat's normalisation."""
+        return self.feature_floor
 
 
 class FusionConfig(BaseModel):
@@ -123,27 +118,35 @@ class ChangeConfig(BaseModel):
     render_backend: Literal["auto", "numba", "torch"] = Field(
         "auto", description="rasteriser of the reference renders: numba (compiled CPU tiles), torch, or auto "
         "(numba when installed)")
-    device: Literal["auto", "cpu", "cuda"] = "auto"
     keep_cues: bool = Field(False, description="return the cue maps with every FrameResult")
 
     @classmethod
-    def preset(cls, name: str, **overrides) -> "ChangeConfig":
+    def preset(cls, name: str, overrides: Mapping[str, Any] | None = None) -> "ChangeConfig":
+        """Preset `name` with every value resolved, then `overrides` ({"section.key": value},
+        validated by `oscd_core.config.apply_overrides`)."""
         p = preset_values(CHANGE_PRESETS, name, "change-detection")
         pose = PoseConfig.preset(p.pop("pose"))
         cfg = cls(pose=pose, cues=CueConfig(**p.pop("cues", {})), fusion=FusionConfig(**p.pop("fusion", {})), **p)
-        return cfg.model_copy(update=overrides) if overrides else cfg
+        return apply_overrides(cfg, overrides)
 
-    def with_fusion(self, **kw) -> "ChangeConfig":
-        return self.model_copy(update={"fusion": self.fusion.model_copy(update=kw)})
 
+#: the paper's cues (METHOD.md §3): C_pix = 0.8·L1 + 0.2·(1 − SSIM), XFeat at the frame's
+#: own resolution, plain min–max normalisation of both cues, no floors
+PAPER_CUES = {"pixel_cue": "l1_dssim", "feature_upsample": 1.0, "pixel_quantile": 1.0, "pixel_floor": 0.0,
+              "feature_floor": 0.0}
 
 CHANGE_PRESETS: dict[str, dict] = {
-    # 2-core CPU: frames up to 640 px (the 320x240 dev suite at full size), sparse fusion, XFeat cue
-    "cpu": {"pose": "cpu", "device": "cpu", "max_side": 640, "cues": {"feature_max_side": 1280},
+    # 2-core CPU (the default): frames up to 640 px (the 320x240 dev suite at full size), the
+    # project's texture cue with its floors, XFeat at 2x on the CPU, sparse fusion
+    "cpu": {"pose": "cpu", "max_side": 640, "cues": {"feature_max_side": 1280, "device": "cpu"},
             "fusion": {"path": "sparse"}},
-    # GPU: the paper's resolution class (1008x560), CUDA rasteriser when gsplat is present
-    "gpu": {"pose": "gpu", "device": "cuda", "max_side": 1008, "cues": {"feature_max_side": 2048},
+    # GPU host: the paper's resolution class (1008x560), XFeat (pose and cue) on CUDA; the
+    # rasteriser and fusion of the online loop stay on the CPU (numba tiles, sparse CSR)
+    "gpu": {"pose": "gpu", "max_side": 1008, "cues": {"feature_max_side": 2048, "device": "cuda"},
             "fusion": {"path": "sparse"}},
+    # the paper's method on a CPU machine: the `cpu` preset with the paper's exact cues
+    "paper": {"pose": "cpu", "max_side": 640, "cues": {"feature_max_side": 1280, "device": "cpu", **PAPER_CUES},
+              "fusion": {"path": "sparse"}},
 }
 
 

@@ -31,6 +31,7 @@ import torch.nn.functional as F
 
 from ..errors import InputError
 from ..features import FeatureConfig, as_float_rgb, get_extractor
+from ..metrics import ssim_map
 from .config import CueConfig
 
 log = logging.getLogger(__name__)
@@ -61,13 +62,6 @@ def robust_minmax(x: torch.Tensor, q: float = 1.0, eps: float = 1e-8, floor: flo
     lo = flat.min()
     hi = flat.max() if q >= 1.0 else torch.kthvalue(flat, int(round(q * (flat.numel() - 1))) + 1).values
     return ((x - lo) / ((hi - lo).clamp_min(floor) + eps)).clamp(0.0, 1.0)
-
-
-def ssim_map(a: torch.Tensor, b: torch.Tensor, window: int = 11) -> torch.Tensor:
-    """Per-pixel SSIM (mean over channels) of two 1×3×H×W images, Gaussian window σ = 1.5."""
-    import kornia
-
-    return kornia.metrics.ssim(a, b, window, max_val=1.0, padding="same").mean(1)[0]
 
 
 def _blur(x: torch.Tensor, window: int, sigma: float) -> torch.Tensor:
@@ -207,9 +201,9 @@ class Sam2Dense(DenseFeatures):
     def __init__(self, config: CueConfig, model=None):
         self.config = config
         self.size = int(config.sam2_input_size)
-        dev = config.device
-        self.device = torch.device("cuda" if (dev == "auto" and torch.cuda.is_available()) or dev == "cuda"
-                                   else "cpu")
+        if config.device == "cuda" and not torch.cuda.is_available():
+            raise InputError("the SAM2 cue asks for device 'cuda' but CUDA is not available; use the cpu preset")
+        self.device = torch.device(config.device)
         self.model = model if model is not None else self._load(config.sam2_model)
         self.model.to(self.device).eval()
         self._pad = (1.0, 1.0)

@@ -1,6 +1,6 @@
-"""Image losses of 3DGS training and change cues: L1, SSIM with an 11×11 Gaussian window (σ = 1.5), PSNR.
-
-METHOD.md §1 (training loss 0.8·L1 + 0.2·(1 − SSIM)) and §3 (the pixel cue's D-SSIM map).
+"""Image losses of 3DGS training: L1 and SSIM with an 11×11 Gaussian window (σ = 1.5) and
+zero padding, as the 3DGS reference implementation (METHOD.md §1: 0.8·L1 + 0.2·(1 − SSIM)).
+The project's image metrics (PSNR, the cues' SSIM map) are in `oscd_core.metrics`.
 Images are H×W×C tensors in [0, 1].
 """
 
@@ -53,8 +53,3 @@ def l1(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 def photometric_loss(render: torch.Tensor, target: torch.Tensor, lambda_dssim: float = 0.2) -> torch.Tensor:
     """(1 − λ)·L1 + λ·(1 − SSIM), the 3DGS training loss."""
     return (1 - lambda_dssim) * l1(render, target) + lambda_dssim * (1 - ssim(render, target))
-
-
-def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
-    mse = float(((a - b) ** 2).mean())
-    return float("inf") if mse == 0 else -10.0 * torch.log10(torch.tensor(mse)).item()

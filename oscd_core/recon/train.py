@@ -14,19 +14,20 @@ import logging
 import math
 import time
 from dataclasses import dataclass, replace
-from typing import Sequence
+from typing import Literal, Sequence
 
 import numpy as np
 import torch
 from pydantic import BaseModel, Field
 from tqdm.auto import tqdm
 
-from ..camera import Camera
+from ..camera import Camera, scene_extent
+from ..metrics import psnr
 from ..errors import InputError, ReconstructionError
 from ..config import preset_values
 from ..gaussians import Gaussians, rgb_to_sh
 from ..render import rasterize
-from .losses import photometric_loss, psnr
+from .losses import photometric_loss
 
 log = logging.getLogger(__name__)
 
@@ -61,8 +62,8 @@ class TrainConfig(BaseModel):
     holdout_every: int = Field(8, description="every k-th image is held out for PSNR (0: train on all)")
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     seed: int = 0
-    device: str = "cpu"
-    backend: str = "torch"
+    device: Literal["cpu", "cuda"] = Field("cpu", description="where the parameters and images live")
+    backend: Literal["torch", "numba", "gsplat"] = Field("torch", description="rasteriser (gsplat: CUDA only)")
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "TrainConfig":
@@ -113,12 +114,6 @@ def _resize(image: np.ndarray, camera: Camera, max_side: int) -> tuple[torch.Ten
     return torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32)), camera
 
 
-def scene_extent(cameras: Sequence[Camera]) -> float:
-    """3DGS's 'cameras extent': 1.1 × the largest camera distance from their mean."""
-    c = np.stack([cam.center for cam in cameras])
-    return float(1.1 * max(np.linalg.norm(c - c.mean(0), axis=1).max(), 1e-3))
-
-
 class _Trainer:
     """Parameters + Adam state + density-control statistics of one training run."""
 
@@ -148,10 +143,10 @@ class _Trainer:
         return self.p["means"].shape[0]
 
     def _reset_stats(self) -> None:
-        n = len(self)
-        self.grad_accum = torch.zeros(n)
-        self.denom = torch.zeros(n)
-        self.max_radii = torch.zeros(n)
+        n, dev = len(self), self.p["means"].device
+        self.grad_accum = torch.zeros(n, device=dev)
+        self.denom = torch.zeros(n, device=dev)
+        self.max_radii = torch.zeros(n, device=dev)
 
     def set_means_lr(self, step: int) -> None:
         c = self.cfg
@@ -166,7 +161,7 @@ class _Trainer:
         grad = out.means2d.grad
         if grad is None:
             return
-        g = grad[vis] * torch.tensor([width / 2.0, height / 2.0])
+        g = grad[vis] * torch.tensor([width / 2.0, height / 2.0], device=grad.device)
         self.grad_accum[vis] += g.norm(dim=-1)
         self.denom[vis] += 1
         self.max_radii[vis] = torch.maximum(self.max_radii[vis], out.radii[vis].float())
@@ -200,7 +195,7 @@ class _Trainer:
         self.ids = ids
 
     def _new_ids(self, n: int) -> torch.Tensor:
-        ids = torch.arange(self.next_id, self.next_id + n, dtype=torch.int64)
+        ids = torch.arange(self.next_id, self.next_id + n, dtype=torch.int64, device=self.ids.device)
         self.next_id += n
         return ids
 
@@ -227,7 +222,7 @@ class _Trainer:
             idx = torch.nonzero(split).squeeze(1)
             rot = self.gaussians().select(idx).rotations()
             s = scales[idx]
-            samples = torch.randn(2, len(idx), 3) * s
+            samples = torch.randn(2, len(idx), 3, device=s.device) * s
             offs = (rot[None] @ samples[..., None]).squeeze(-1)
             for k, v in self.p.items():
                 rep = v.detach()[idx].repeat(2, *([1] * (v.dim() - 1)))
@@ -241,12 +236,12 @@ class _Trainer:
             # clones and split samples are new primitives; a clone's original keeps its id
             self._replace(None, new, self._new_ids(n_new))
         # prune: split originals, transparent, oversized
-        keep = torch.ones(len(self), dtype=torch.bool)
+        keep = torch.ones(len(self), dtype=torch.bool, device=self.ids.device)
         keep[:n][split] = False
         opac = torch.sigmoid(self.p["opacity_logits"].detach())
         keep &= opac >= c.prune_opacity
         if prune_big:
-            radii = torch.cat([self.max_radii, torch.zeros(len(self) - n)])
+            radii = torch.cat([self.max_radii, self.max_radii.new_zeros(len(self) - n)])
             world = self.p["log_scales"].detach().exp().max(1).values
             keep &= ~((radii > c.prune_screen_radius) | (world > c.prune_world_scale * self.extent))
         if len(self) and not keep.all():
@@ -267,6 +262,19 @@ class _Trainer:
                     st["exp_avg_sq"].zero_()
 
 
+def training_device(cfg: TrainConfig) -> torch.device:
+    """The device of `cfg`, checked against its backend before any CUDA call: InputError
+    when CUDA is asked for and absent, or the backend cannot run on the device."""
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise InputError("training asks for device 'cuda' but CUDA is not available here; "
+                         "use the cpu preset (or --set device=cpu backend=torch)")
+    if cfg.backend == "gsplat" and cfg.device != "cuda":
+        raise InputError("the gsplat rasteriser runs on CUDA only; set device=cuda or backend=torch")
+    if cfg.backend == "numba" and cfg.device != "cpu":
+        raise InputError("the numba rasteriser runs on the CPU only; set backend=gsplat or torch on CUDA")
+    return torch.device(cfg.device)
+
+
 def split_views(n: int, holdout_every: int) -> tuple[list[int], list[int]]:
     if holdout_every <= 0 or n < 4:
         return list(range(n)), []
@@ -280,6 +288,7 @@ def train_reference(images: Sequence[np.ndarray], cameras: Sequence[Camera], poi
     """Train a 3DGS scene on `images` (H×W×3 float32 in [0, 1]) seen by `cameras`,
     initialised from the sparse `points` (or from `init`)."""
     cfg = TrainConfig.preset(config) if isinstance(config, str) else config
+    device = training_device(cfg)
     if len(images) != len(cameras) or len(images) == 0:
         raise InputError(f"train_reference needs one camera per image (got {len(images)} images, "
                          f"{len(cameras)} cameras)")
@@ -295,8 +304,9 @@ def train_reference(images: Sequence[np.ndarray], cameras: Sequence[Camera], poi
                                   scale_factor=cfg.init_scale)
     else:
         g = init.detach().with_degree(cfg.sh_degree)
-    tr = _Trainer(g, cfg, extent)
-    bg = torch.tensor(cfg.background, dtype=torch.float32)
+    data = [(img.to(device), cam) for img, cam in data]
+    tr = _Trainer(g.to(device), cfg, extent)
+    bg = torch.tensor(cfg.background, dtype=torch.float32, device=device)
     t0 = time.perf_counter()
     order: list[int] = []
     bar = tqdm(range(1, cfg.iterations + 1), desc="3DGS training", disable=not progress, leave=False)
@@ -331,4 +341,4 @@ def train_reference(images: Sequence[np.ndarray], cameras: Sequence[Camera], poi
         p_held = mean_psnr(held_idx)
     log.info("3DGS: %d Gaussians after %d iterations in %.1f s; PSNR train %.2f dB, held-out %s",
              len(g), cfg.iterations, seconds, p_train, "n/a" if p_held is None else f"{p_held:.2f} dB")
-    return TrainResult(g, p_train, p_held, seconds, cfg.iterations, train_idx, held_idx)
+    return TrainResult(g.to("cpu"), p_train, p_held, seconds, cfg.iterations, train_idx, held_idx)
