@@ -10,7 +10,7 @@ export MALLOC_TRIM_THRESHOLD_ := 17179869184
 export PREFECT_SERVER_ANALYTICS_ENABLED := false
 export DO_NOT_TRACK := 1
 
-.PHONY: setup browser test demo bench clean
+.PHONY: setup browser test demo bench clean gpu-check
 
 setup: $(STAMP)
 
@@ -37,3 +37,9 @@ bench: setup
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
+
+# For a maintainer with a CUDA GPU: gsplat vs torch agreement, bench raster on CUDA, the
+# online loop at 1008x560 and the gpu training preset, one table (< 10 min). Without a GPU
+# it prints one line and fails.
+gpu-check: setup
+	$(BIN)/python scripts/gpu_check.py --json out/gpu_check.json

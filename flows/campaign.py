@@ -132,7 +132,7 @@ def inspection_round(site: str, source: str, store: str, round: int | None = Non
             outcome = tasks.detect_online.submit(s, k, snapshot, src, config, run_id).result()
         with gpu_stage():
             refined = tasks.refine.submit(s, snapshot, outcome, config).result()
-        metrics = tasks.commit_round(s, k, outcome, refined, src, run_id, steps.config_hash(config),
+        metrics = tasks.commit_round(s, k, outcome, refined, src, run_id, steps.round_config_hash(config),
                                      {"online_s": outcome.seconds})
     return {"site": site, "round": k, "frames": outcome.frames, "localised": outcome.localised,
             **{key: v for key, v in metrics.items() if key not in ("per_frame", "inputs")}}

@@ -102,7 +102,8 @@ def run_demo(out: str | Path, preset: str = "demo", seed: int = 0, echo: Callabl
              f"mIoU {_f(row['miou'])}, {row['localised']}/{row['frames']} frames localised ({row['seconds']:.0f} s)")
 
     echo("[demo] 5/5 history and report")
-    from flows.commands.campaign import history_rows, print_history_table
+    from flows.commands.campaign import print_history_table
+    from flows.report import history_rows
     from flows.report import write_report
     from storage import CampaignStore
 

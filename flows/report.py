@@ -118,14 +118,16 @@ def svg_history(rows: Sequence[dict], width: int = 420, height: int = 180) -> st
 
 
 def history_rows(site, upto: int | None = None) -> list[dict]:
+    """One row per round of a site (up to round `upto`): status, frames, localised (count and
+    fraction), F1, mIoU, tag, completion time; `oscd history`, the report and the demo use it."""
     rows = []
     for info in site.rounds():
         if upto is not None and info.round > upto:
             continue
-        m = site.round_summary(info.round).metrics
+        m = site.round_summary(info.round).metrics if info.frames else {}
         rows.append({"round": info.round, "status": info.status, "frames": info.frames,
                      "localised": info.localised, "loc": info.localised / info.frames if info.frames else None,
-                     "f1": m.get("f1"), "miou": m.get("miou")})
+                     "f1": m.get("f1"), "miou": m.get("miou"), "tag": info.tag, "completed": info.completed})
     return rows
 
 

@@ -256,7 +256,7 @@ def test_pixel_cue_normalisation_is_robust_to_a_few_extreme_pixels():
     assert float(feature_cue(fa, fb, 48, 64, floor=8.0).max()) == pytest.approx(0.25, abs=1e-3)
     # the defaults: the texture cue set has both floors, the paper's cues none
     assert CueConfig().pixel_normaliser() == (0.98, 0.3) and CueConfig().feature_range_floor() == 7.0
-    paper = CueConfig(pixel_cue="l1_dssim")
+    paper = ChangeConfig.preset("paper").cues
     assert paper.pixel_normaliser() == (1.0, 0.0) and paper.feature_range_floor() == 0.0
 
 
@@ -279,7 +279,7 @@ def test_sam2_plugin_plumbing_with_a_tiny_random_model():
     f = ext(img)
     assert f.shape == (8, 8, 256) and torch.isfinite(f).all()
     assert ext.valid_fraction(100, 60) == (1.0, pytest.approx(77 / 128))   # aspect kept, padded below
-    c = compute_cues(img, img[::-1].copy(), CueConfig(feature="sam2", device="cpu"), features=ext)
+    c = compute_cues(img, img[::-1].copy(), CueConfig(feature="sam2", feature_floor=0.0, device="cpu"), features=ext)
     assert c.feature.shape == (60, 100) and float(c.feature.max()) == pytest.approx(1.0, abs=1e-5)
 
 
@@ -373,7 +373,7 @@ def _run_round(site, ref, index, cfg):
     from oscd_core.io import load_gt_masks
 
     lay = SceneLayout.from_dir(site)
-    det = OnlineDetector(ref, index, cfg)
+    det = OnlineDetector(ref, index, cfg, keep_views=True)
     frames = frames_from_folder(lay.inference_images, inference_camera(lay, ref.cameras))
     res = list(detect_online(ref, index, frames, cfg, detector=det, progress=False))
     return det, res, load_gt_masks(lay.gt_masks)
@@ -385,7 +385,7 @@ def test_end_to_end_tiny_site_beats_pairwise(tiny_sites):
     from oscd_core.metrics import evaluate_masks
 
     site, _, ref, index = tiny_sites
-    cfg = ChangeConfig.preset("cpu").model_copy(update={"keep_cues": True})
+    cfg = ChangeConfig.preset("cpu")
     det, res, gt = _run_round(site, ref, index, cfg)
     assert sum(r.ok for r in res) >= len(res) - 1, [r.reason for r in res]
     assert all(r.ok == (r.mask is not None) for r in res)
@@ -410,7 +410,7 @@ def test_end_to_end_tiny_site_beats_pairwise(tiny_sites):
 def distractor_round(tiny_sites):
     """The distractor-only round of the tiny site, online, then refined (800 steps)."""
     site, dis, ref, index = tiny_sites
-    det, res, gt = _run_round(dis, ref, index, ChangeConfig.preset("cpu").model_copy(update={"keep_cues": True}))
+    det, res, gt = _run_round(dis, ref, index, ChangeConfig.preset("cpu"))
     assert not any(m.any() for m in gt.values())
     ok = [r for r in res if r.ok]
     assert len(ok) >= len(res) - 1
@@ -444,7 +444,7 @@ def test_refine_is_a_fixed_number_of_extra_steps_and_offline_mode(wall_state):
     from oscd_core.change import detect_offline
 
     g, cams, _ = wall_state
-    cfg = ChangeConfig.preset("cpu").model_copy(update={"cues": CueConfig(feature="none")}).with_fusion(n_iter=3)
+    cfg = ChangeConfig.preset("cpu", {"cues.feature": "none", "fusion.n_iter": 3})
     rng = np.random.default_rng(0)
     frames = [Frame(rng.random((H, W, 3)).astype(np.float32), c, f"f{i}") for i, c in enumerate(cams)]
     poses = {f.name: c for f, c in zip(frames, cams)}
@@ -453,6 +453,23 @@ def test_refine_is_a_fixed_number_of_extra_steps_and_offline_mode(wall_state):
     assert det.state.step == 3 * len(frames)
     masks = det.refine(7)
     assert det.state.step == 3 * len(frames) + 7 and set(masks) == {"f0", "f1", "f2"}
-    res, off = detect_offline(g, None, frames, cfg.with_fusion(offline_steps=11), poses=poses)
+    offline = ChangeConfig.preset("cpu", {"cues.feature": "none", "fusion.n_iter": 3, "fusion.offline_steps": 11})
+    res, off = detect_offline(g, None, frames, offline, poses=poses)
     assert [r.status for r in res] == ["ok"] * 3 and all(r.mask is None for r in res)
     assert set(off) == {"f0", "f1", "f2"} and all(m.shape == (H, W) for m in off.values())
+
+
+def test_detector_keeps_frame_images_and_renders_only_when_asked(wall_state):
+    """The state holds what refinement needs; images, renders and cue maps only with keep_views."""
+    g, cams, _ = wall_state
+    cfg = ChangeConfig.preset("cpu", {"cues.feature": "none", "fusion.n_iter": 1})
+    rng = np.random.default_rng(0)
+    frames = [Frame(rng.random((H, W, 3)).astype(np.float32), c, f"f{i}") for i, c in enumerate(cams)]
+    lean, keeping = OnlineDetector(g, None, cfg), OnlineDetector(g, None, cfg, keep_views=True)
+    for det in (lean, keeping):
+        for f, c in zip(frames, cams):
+            assert det.process(f, c).ok
+    assert not lean.images and not lean.renders and not lean.cues and len(lean.state.views) == len(frames)
+    assert set(keeping.images) == set(keeping.renders) == set(keeping.cues) == {"f0", "f1", "f2"}
+    assert keeping.renders["f0"].shape == (H, W, 3)
+

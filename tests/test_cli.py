@@ -141,22 +141,25 @@ def test_read_command_errors(store, tmp_path, capsys):
     assert_user_error(code, err, "no completed round 3")
 
 
-def test_cue_and_mask_rule_option_errors_and_overrides(tmp_path, capsys):
-    from flows.commands.detect import _config
+def test_set_option_errors_and_overrides(tmp_path, capsys):
+    from flows.commands.detect import change_config
 
-    code, _, err = oscd("bench", "detect", "--json", str(tmp_path / "b.json"), "--cue", "bogus=1", capsys=capsys)
+    code, _, err = oscd("bench", "detect", "--json", str(tmp_path / "b.json"), "--set", "cues.bogus=1", capsys=capsys)
     assert_user_error(code, err, "unknown setting")
-    code, _, err = oscd("bench", "detect", "--json", str(tmp_path / "b.json"), "--cue", "pixel_cue=rainbow",
+    code, _, err = oscd("bench", "detect", "--json", str(tmp_path / "b.json"), "--set", "cues.pixel_cue=rainbow",
                         capsys=capsys)
     assert_user_error(code, err, "pixel_cue")
-    code, _, err = oscd("bench", "detect", "--json", str(tmp_path / "b.json"), "--cue", "pixel_cue", capsys=capsys)
+    code, _, err = oscd("bench", "detect", "--json", str(tmp_path / "b.json"), "--set", "cues.pixel_cue",
+                        capsys=capsys)
     assert_user_error(code, err, "KEY=VALUE")
     assert not (tmp_path / "b.json").exists()
-    cfg = _config("cpu", None, None, cue={"pixel_cue": "l1_dssim", "feature_upsample": "1"})
+    cfg = change_config("cpu", ["cues.pixel_cue=l1_dssim", "cues.feature_upsample=1"])
     assert cfg.cues.pixel_cue == "l1_dssim" and cfg.cues.feature_upsample == 1.0
-    assert cfg.cues.pixel_normaliser() == (1.0, 0.0)      # the paper's cue keeps plain min–max
-    code, _, err = oscd("detect", str(tmp_path), "--out", str(tmp_path / "o"), "--mask-rule", "vote", capsys=capsys)
-    assert_user_error(code, err, "--mask-rule")
+    paper = change_config("paper", None)
+    assert paper.cues.pixel_normaliser() == (1.0, 0.0)      # the paper's cue keeps plain min–max
+    code, _, err = oscd("detect", str(tmp_path), "--out", str(tmp_path / "o"), "--set", "fusion.mask_rule=vote",
+                        capsys=capsys)
+    assert_user_error(code, err, "mask_rule")
     assert not (tmp_path / "o").exists()
 
 
@@ -235,7 +238,9 @@ def test_site_create_runs_the_survey_and_reuses_cached_stages(tmp_path, capsys):
         root = tmp_path / "campaign"
         ref = ch.tiny_site() / "reference_scene"
         code, out, err = oscd("site", "create", "s2", "--store", str(root), "--images", str(ref / "images"),
-                              "--colmap", str(ref / "sparse_gt"), "--train", json.dumps(ch.TRAIN), capsys=capsys)
+                              "--colmap", str(ref / "sparse_gt"), "--train", ch.TRAIN["preset"],
+                              *[a for k, v in ch.TRAIN.items() if k != "preset" for a in ("--set", f"{k}={v}")],
+                              capsys=capsys)
     finally:
         steps.train_reference_scene = real
     assert code == 0, err

@@ -17,7 +17,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator, Literal
+from typing import Iterable, Iterator, Literal, Protocol
 
 import numpy as np
 import torch
@@ -25,7 +25,7 @@ import torch
 from ..camera import Camera, Frame
 from ..gaussians import Gaussians
 from ..io import is_image, read_image
-from ..pose import Localiser
+from ..pose import Localiser, PoseResult
 from ..recon.reference import ReferenceScene
 from ..render import BlendWeights, blend_weights
 from .config import ChangeConfig, resolve_config
@@ -88,11 +88,27 @@ def _fit_size(image: np.ndarray, camera: Camera, max_side: int) -> tuple[np.ndar
     return image, camera
 
 
-class OnlineDetector:
-    """Online change detection over one inspection round (stateful, one frame at a time)."""
+class FrameLocaliser(Protocol):
+    """A localiser plug-in: the pose of one frame from its image and intrinsics. Its result
+    has `ok`, `camera` (with the pose), `reason`, `inliers` and `timings_ms` (the
+    `descriptors`, `retrieval`, `pose` modules), as `oscd_core.pose.PoseResult`."""
 
-    def __init__(self, reference, pose_index=None, config: ChangeConfig | str | None = None, localiser=None):
+    def localise(self, image: np.ndarray, camera: Camera) -> PoseResult: ...
+
+
+class OnlineDetector:
+    """Online change detection over one inspection round (stateful, one frame at a time).
+
+    Memory: the state keeps, per localised frame, what refinement needs (its cue and its
+    sparse blending weights). `keep_views=True` also keeps each frame's image, the render of
+    R_ref at its pose and its cue maps in `.images`, `.renders`, `.cues` (the baselines
+    need them): at 320×240 that is 2,764,800 bytes more per frame (image and render
+    H×W×3 float32, the three H×W float32 cue maps)."""
+
+    def __init__(self, reference, pose_index=None, config: ChangeConfig | str | None = None,
+                 localiser: FrameLocaliser | None = None, keep_views: bool = False):
         self.config = resolve_config(config)
+        self.keep_views = keep_views
         self.reference = _as_reference(reference)
         self.gaussians = self.reference.gaussians.detach().to("cpu")
         self.state = ChangeState.create(self.gaussians, self.config.fusion)
@@ -100,9 +116,9 @@ class OnlineDetector:
         self._localiser = localiser
         self.features = get_dense_features(self.config.cues)
         self.results: list[FrameResult] = []
-        self.cues: dict[str, ChangeCues] = {}     # kept when config.keep_cues (baselines need them)
-        self.images: dict[str, np.ndarray] = {}   # kept when config.keep_cues
-        self.renders: dict[str, np.ndarray] = {}  # R_ref at each frame's pose, kept when config.keep_cues
+        self.cues: dict[str, ChangeCues] = {}     # kept when keep_views (baselines need them)
+        self.images: dict[str, np.ndarray] = {}   # kept when keep_views
+        self.renders: dict[str, np.ndarray] = {}  # R_ref at each frame's pose, kept when keep_views
         self._sh_degree = self.gaussians.sh_degree
         from ..render.numba_backend import numba_available
 
@@ -141,8 +157,11 @@ class OnlineDetector:
         return rgb, ChangeView.from_weights("", camera, torch.zeros(0), bw)
 
     def warm_up(self, camera: Camera) -> None:
-        """Compile or load the kernels and models once, outside any timed loop: one render of
-        R_ref at `camera` and the cues of that render against itself."""
+        """Compile or load the kernels and models once, outside any timed loop: the localiser
+        (when a pose index is given), one render of R_ref at `camera` and the cues of that
+        render against itself."""
+        if self.pose_index is not None:
+            self.localiser  # noqa: B018 - builds the localiser (XFeat, the index's matchers)
         rendered, _ = self.render_reference(camera, self.config.fusion.min_weight)
         compute_cues(rendered, rendered, self.config.cues, self.features)
 
@@ -202,7 +221,7 @@ class OnlineDetector:
         mask = self.state.mask(len(self.state.views) - 1)
         t4 = time.perf_counter()
         t.update(render=(t1 - t0) * 1e3, cues=(t2 - t1) * 1e3, fusion=(t3 - t2) * 1e3, mask=(t4 - t3) * 1e3)
-        if cfg.keep_cues:
+        if self.keep_views:
             self.cues[frame.name] = cues
             self.images[frame.name] = image
             self.renders[frame.name] = rendered

@@ -1,0 +1,255 @@
+"""Change detection on a scene folder and its benchmark (METHOD.md §3, §4, §6, §7; issue 5).
+
+`detect_scene` is `oscd detect`: the reference stage (cached), the online detector over
+the inference images, refinement, masks/poses/timings (and the evaluation) on disk.
+`bench_scene` is one scene of `oscd bench detect`: online / refined / offline / the three
+baselines / the `fused_cue` variant on the same poses and cues, the FPS and per-module
+breakdown, the sparse-vs-autograd fusion speed, the n_iter sweep and the fraction of
+pixels flagged. `bench_summary` averages scenes. All return plain dicts.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ..change import OnlineDetector, SceneLayout, baselines, detect_online, frames_from_folder, inference_camera
+from ..change.config import ChangeConfig
+from ..change.fusion import fusion_step, optimise
+from ..change.online import MODULES, FrameResult, replay_online
+from ..change.representation import ChangeState
+from ..errors import InputError
+from ..io import load_gt_masks
+from ..metrics import evaluate_masks, timing_summary
+from ..recon.reference import build_reference
+from ..recon.train import TrainConfig
+from ..render.numba_backend import numba_available
+
+log = logging.getLogger(__name__)
+
+#: the n_iter values of the speed/accuracy sweep
+SWEEP = (2, 4, 8, 16, 32)
+SCORE_KEYS = ("miou", "f1", "pooled_iou", "pooled_f1", "n_images", "n_missing")
+
+
+def train_config(preset: str, iterations: int | None = None, init_scale: float | None = None) -> TrainConfig:
+    """The 3DGS training settings of the reference: a named preset, optionally with a
+    shorter schedule (densification over the first 3/4, every 50 iterations) and another
+    initial Gaussian size."""
+    over: dict[str, Any] = {} if init_scale is None else {"init_scale": init_scale}
+    if iterations is not None:
+        over.update(iterations=iterations, densify_from=min(100, iterations // 4),
+                    densify_until=iterations * 3 // 4, densify_every=50)
+    return TrainConfig.preset(preset, **over)
+
+
+def scores(pred: Mapping[str, np.ndarray | None], gt: Mapping[str, np.ndarray]) -> dict:
+    """The summary scores of `metrics.evaluate_masks` (a missing frame is an empty mask)."""
+    s = evaluate_masks(pred, gt)
+    return {k: s[k] for k in SCORE_KEYS}
+
+
+def flagged_fraction(masks: Mapping[str, np.ndarray | None], names: list[str], shape: tuple[int, int]) -> float:
+    """Fraction of pixels flagged as changed over all frames `names` (a frame without a
+    mask counts as `shape`, unflagged)."""
+    flagged = total = 0
+    for n in names:
+        m = masks.get(n)
+        if m is None:
+            total += shape[0] * shape[1]
+        else:
+            flagged += int(np.count_nonzero(m))
+            total += m.size
+    return flagged / total if total else 0.0
+
+
+def _write_mask(path: Path, mask: np.ndarray | None, shape: tuple[int, int]) -> None:
+    m = np.zeros(shape, bool) if mask is None else mask
+    if not cv2.imwrite(str(path), (m.astype(np.uint8) * 255)):
+        raise InputError(f"cannot write {path}: check the output folder is writable")
+
+
+def _mask_shape(results: list[FrameResult], intr) -> tuple[int, int]:
+    shape = next((r.mask.shape for r in results if r.mask is not None), None)
+    if shape is not None:
+        return shape
+    cam = next(iter(intr.values())) if isinstance(intr, dict) else intr
+    return cam.height, cam.width
+
+
+def detect_scene(scene: str | Path, out: str | Path, config: ChangeConfig, train: TrainConfig,
+                 colmap: str | Path | None = None, reference_ply: str | Path | None = None, gt_poses: bool = False,
+                 refine_steps: int | None = None, on_skipped: Callable[[FrameResult], None] | None = None) -> dict:
+    """`oscd detect`: writes change_mask/, change_mask_refined/, poses.json, timings.json
+    (and evaluation.json when the scene has gt_mask/) under `out`, the reference cache in
+    `out/cache`. Returns {"timings": ..., "evaluation": ...}. `on_skipped` is told of every
+    frame that got no mask."""
+    out = Path(out)
+    layout = SceneLayout.from_dir(scene, colmap, use_gt_poses=gt_poses)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    ref, index = build_reference(layout.reference_images, out / "cache", layout.reference_model,
+                                 sfm="gpu" if config.pose.features.device == "cuda" else "cpu", train=train,
+                                 pose=config.pose, reference_ply=reference_ply)
+    setup_s = time.perf_counter() - t0
+    intr = inference_camera(layout, ref.cameras)
+    det = OnlineDetector(ref, index, config)
+    (out / "change_mask").mkdir(exist_ok=True)
+    (out / "change_mask_refined").mkdir(exist_ok=True)
+    results: list[FrameResult] = []
+    t0 = time.perf_counter()
+    for r in detect_online(ref, index, frames_from_folder(layout.inference_images, intr), config, detector=det):
+        results.append(r)
+        if r.mask is not None:
+            _write_mask(out / "change_mask" / f"{r.name}.png", r.mask, r.mask.shape)
+        elif on_skipped is not None:
+            on_skipped(r)
+    online_s = time.perf_counter() - t0
+    if not results:
+        raise InputError(f"no images in {layout.inference_images}")
+    online = {r.name: r.mask for r in results}
+    t0 = time.perf_counter()
+    refined = det.refine(refine_steps)
+    refine_s = time.perf_counter() - t0
+    shape = _mask_shape(results, intr)
+    for r in results:   # unlocalised / unreadable frames get an empty mask file, reported in poses.json
+        if r.mask is None:
+            _write_mask(out / "change_mask" / f"{r.name}.png", None, shape)
+        _write_mask(out / "change_mask_refined" / f"{r.name}.png", refined.get(r.name), shape)
+    (out / "poses.json").write_text(json.dumps([r.to_dict() for r in results], indent=1))
+    ok = [r for r in results if r.ok]
+    timing = {"setup_s": setup_s, "online_s": online_s, "refine_s": refine_s, "frames": len(results),
+              "localised": len(ok), "fps": len(results) / online_s if online_s else None,
+              "breakdown_ms": timing_summary([r.timings_ms for r in ok], MODULES)}
+    (out / "timings.json").write_text(json.dumps(timing, indent=1))
+    summary: dict[str, Any] = {"timings": timing}
+    if layout.gt_masks is not None:
+        gt = load_gt_masks(layout.gt_masks)
+        summary["evaluation"] = {"online": scores(online, gt), "refined": scores(refined, gt)}
+        (out / "evaluation.json").write_text(json.dumps(summary["evaluation"], indent=1))
+    return summary
+
+
+def time_fusion(state: ChangeState, n_steps: int, backend: str) -> tuple[float, float, float]:
+    """(sparse s/step, autograd s/step, max |Δloss|) for the same steps on the same views;
+    the autograd path re-rasterises R_change with `backend` at every step."""
+    rng = np.random.default_rng(0)
+    idx = [int(rng.integers(0, len(state.views))) for _ in range(n_steps)]
+    res = {}
+    for path in ("sparse", "autograd"):
+        st = state.fork()
+        st.reset()
+        t0 = time.perf_counter()
+        losses = [fusion_step(st, i, path, backend) for i in idx]
+        res[path] = ((time.perf_counter() - t0) / n_steps, losses)
+    dl = float(np.max(np.abs(np.array(res["sparse"][1]) - np.array(res["autograd"][1]))))
+    return res["sparse"][0], res["autograd"][0], dl
+
+
+def bench_scene(scene: str | Path, cache: str | Path, config: ChangeConfig, train: TrainConfig,
+                refine_steps: int = 3000, offline_steps: int = 3000, speed_steps: int = 8) -> dict:
+    """One scene of the change-detection benchmark (GT poses of the reference, GT masks).
+    The reference is cached in `cache/<scene name>`."""
+    scene = Path(scene)
+    layout = SceneLayout.from_dir(scene, use_gt_poses=True)
+    if layout.gt_masks is None:
+        raise InputError(f"{scene} has no gt_mask/ folder: the benchmark needs ground-truth masks")
+    t0 = time.perf_counter()
+    ref, index = build_reference(layout.reference_images, Path(cache) / scene.name, layout.reference_model,
+                                 train=train, pose=config.pose)
+    setup_s = time.perf_counter() - t0
+    gt = load_gt_masks(layout.gt_masks)
+    intr = inference_camera(layout, ref.cameras)
+    frames = list(frames_from_folder(layout.inference_images, intr))   # read before timing: I/O excluded
+    det = OnlineDetector(ref, index, config, keep_views=True)           # the baselines need the views
+    if frames and ref.cameras:
+        det.warm_up(next(iter(ref.cameras.values())).resized(frames[0].camera.width, frames[0].camera.height))
+    t0 = time.perf_counter()
+    results = [det.process(f) for f in frames]
+    wall = time.perf_counter() - t0
+    ok = [r for r in results if r.ok]
+    names = [r.name for r in results]
+    shape = _mask_shape(results, intr)
+    online = {r.name: r.mask for r in results}
+    out: dict[str, Any] = {"scene": scene.name, "frames": len(results), "localised": len(ok), "setup_s": setup_s,
+                           "n_gaussians": len(ref.gaussians), "reference": ref.info, "fps": len(results) / wall,
+                           "breakdown_ms": timing_summary([r.timings_ms for r in ok], MODULES)}
+    out["online"] = scores(online, gt)
+    state0 = det.state.fork()
+    t0 = time.perf_counter()
+    refined = det.refine(refine_steps)
+    out["refined"] = scores(refined, gt)
+    out["refine_s"] = time.perf_counter() - t0
+    out["flagged_fraction"] = {"online": flagged_fraction(online, names, shape),
+                               "refined": flagged_fraction(refined, names, shape)}
+    # the 'fused_cue' mask rule (a variant): the same fusion runs, masks thresholded with the frame's cue
+    variant, _, _ = replay_online(det.gaussians, state0.views, config, rule="fused_cue")
+    out["variants"] = {"online_fused_cue": scores(variant, gt),
+                       "refined_fused_cue": scores(det.state.masks("fused_cue"), gt)}
+    off = ChangeState.create(det.gaussians, config.fusion)
+    off.views = list(state0.views)
+    t0 = time.perf_counter()
+    optimise(off, offline_steps, progress="offline fusion")
+    out["offline"] = scores(off.masks(), gt)
+    out["offline_s"] = time.perf_counter() - t0
+    cams = {r.name: r.camera for r in ok}
+    out["baselines"] = {
+        "mv3dcd": scores(baselines.mv3dcd_masks(det.gaussians, state0.views, det.cues, config, images=det.images,
+                                                renders=det.renders), gt),
+        "pairwise": scores(baselines.pairwise_masks(det.cues, config.baselines), gt),
+        "nearest": scores(baselines.nearest_masks(det.images, cams, ref.cameras, ref.images, config), gt),
+    }
+    # fusion speed: autograd rasteriser path vs sparse path, the same steps
+    if state0.views and speed_steps > 0:
+        backend = "numba" if numba_available() else "torch"   # the fastest differentiable CPU rasteriser
+        ts, ta, dl = time_fusion(state0, speed_steps, backend)
+        out["fusion_ms_per_step"] = {"sparse": ts * 1e3, "autograd": ta * 1e3, "max_loss_diff": dl,
+                                     "autograd_backend": backend}
+        out["fusion_speedup"] = ta / ts
+    # n_iter sweep: same poses and cues, fusion re-run; FPS = frames / (measured non-fusion time + fusion time)
+    non_fusion_s = sum(sum(v for k, v in r.timings_ms.items() if k != "fusion") for r in results) / 1e3
+    out["sweep"] = {}
+    for n in SWEEP:
+        masks, fs, _ = replay_online(det.gaussians, state0.views, config, n_iter=n)
+        out["sweep"][str(n)] = {"f1": scores(masks, gt)["f1"], "fps": len(results) / (non_fusion_s + fs)}
+    return out
+
+
+def bench_summary(scenes: list[dict]) -> dict:
+    """Means over scenes of every score, FPS, breakdown, speedup, sweep and flagged fraction."""
+    def m(get):
+        vals = [get(s) for s in scenes]
+        vals = [v for v in vals if v is not None]
+        return float(np.mean(vals)) if vals else None
+
+    out: dict[str, Any] = {k: {"miou": m(lambda s, k=k: s[k]["miou"]), "f1": m(lambda s, k=k: s[k]["f1"])}
+                           for k in ("online", "refined", "offline")}
+    out["baselines"] = {b: {"miou": m(lambda s, b=b: s["baselines"][b]["miou"]),
+                            "f1": m(lambda s, b=b: s["baselines"][b]["f1"])} for b in ("mv3dcd", "pairwise", "nearest")}
+    out["variants"] = {v: {"miou": m(lambda s, v=v: s.get("variants", {}).get(v, {}).get("miou")),
+                           "f1": m(lambda s, v=v: s.get("variants", {}).get(v, {}).get("f1"))}
+                       for v in ("online_fused_cue", "refined_fused_cue")}
+    out["flagged_fraction"] = {k: m(lambda s, k=k: s.get("flagged_fraction", {}).get(k)) for k in ("online", "refined")}
+    out["fps"] = m(lambda s: s["fps"])
+    out["fusion_speedup"] = m(lambda s: s.get("fusion_speedup"))
+    mods = scenes[0]["breakdown_ms"].keys() if scenes else []
+    out["breakdown_ms"] = {k: m(lambda s, k=k: s["breakdown_ms"][k]) for k in mods}
+    out["sweep"] = {n: {"f1": m(lambda s, n=n: s["sweep"][n]["f1"]), "fps": m(lambda s, n=n: s["sweep"][n]["fps"])}
+                    for n in (scenes[0]["sweep"] if scenes else {})}
+    return out
+
+
+def bench_document(scenes: list[dict], settings: Mapping[str, Any]) -> dict:
+    """The JSON document of `oscd bench detect`: scenes by name, their mean, the headline
+    numbers at the top level, the settings (with the resolved change config)."""
+    mean = bench_summary(scenes)
+    return {"scenes": {r["scene"]: r for r in scenes}, "mean": mean,
+            **{k: mean[k] for k in ("fps", "breakdown_ms", "fusion_speedup", "sweep")},
+            "settings": {**settings, "n_scenes": len(scenes)}}
