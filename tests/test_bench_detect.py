@@ -38,8 +38,11 @@ def test_bench_detect_writes_the_documented_json(tmp_path):
         assert set(block["breakdown_ms"]) == MODULES and block["breakdown_ms"]["render"] > 0
         assert set(block["sweep"]) == {"2", "4", "8", "16", "32"}
         assert all(v["fps"] > 0 and 0 <= v["f1"] <= 1 for v in block["sweep"].values())
+        assert set(block["flagged_fraction"]) == {"online", "refined"}
+        assert all(0.0 <= v <= 1.0 for v in block["flagged_fraction"].values())
     assert scene["localised"] >= scene["frames"] - 1 and data["fps"] > 0
     # the sparse and the autograd fusion paths ran the same steps with the same losses
     assert scene["fusion_ms_per_step"]["max_loss_diff"] < 1e-3 and data["fusion_speedup"] > 1
     assert data["settings"]["n_scenes"] == 1
+    assert data["settings"]["change_config"]["cues"]["pixel_floor"] == 0.3     # the resolved preset is recorded
     assert "mIoU / F1 per method" in res.output and "sweep n_iter" in res.output
