@@ -21,7 +21,7 @@ NO_CUDA = pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is present:
 def test_presets_state_their_resolved_values():
     dump = ChangeConfig.preset("cpu").model_dump()
     assert dump["cues"]["pixel_quantile"] == 0.98 and dump["cues"]["pixel_floor"] == 0.3
-    assert dump["cues"]["feature_floor"] == 7.0 and "device" not in dump
+    assert dump["cues"]["feature_floor"] == 7.0 and "device" not in dump and dump["render_backend"] == "numba"
     assert None not in dump["cues"].values()
     paper = ChangeConfig.preset("paper").cues
     assert (paper.pixel_cue, paper.feature_upsample, paper.pixel_quantile, paper.pixel_floor, paper.feature_floor) \

@@ -115,9 +115,9 @@ class ChangeConfig(BaseModel):
     baselines: BaselineConfig = Field(default_factory=BaselineConfig)
     pose: PoseConfig = Field(default_factory=PoseConfig)
     max_side: int = Field(0, description="frames are processed at most this large (0: full size)")
-    render_backend: Literal["auto", "numba", "torch"] = Field(
-        "auto", description="rasteriser of the reference renders: numba (compiled CPU tiles), torch, or auto "
-        "(numba when installed)")
+    render_backend: Literal["numba", "torch"] = Field(
+        "numba", description="rasteriser of the reference renders (CPU): numba (compiled tiles, a declared "
+        "dependency) or torch (the reference backend)")
     keep_cues: bool = Field(False, description="return the cue maps with every FrameResult")
 
     @classmethod

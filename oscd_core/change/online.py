@@ -120,10 +120,7 @@ class OnlineDetector:
         self.images: dict[str, np.ndarray] = {}   # kept when keep_views
         self.renders: dict[str, np.ndarray] = {}  # R_ref at each frame's pose, kept when keep_views
         self._sh_degree = self.gaussians.sh_degree
-        from ..render.numba_backend import numba_available
-
-        backend = self.config.render_backend
-        self._use_numba = backend == "numba" or (backend == "auto" and numba_available())
+        self._use_numba = self.config.render_backend == "numba"
         # the localiser's XFeat pass gives the frame's dense map when the cue uses the same one
         c, p = self.config.cues, self.config.pose
         self._reuse_dense = (c.feature == "xfeat" and c.feature_upsample == 1.0
