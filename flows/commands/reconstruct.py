@@ -11,17 +11,18 @@ from typing import Optional
 import typer
 
 from oscd_core.recon.reference import build_reference
+from oscd_core.recon.train import TrainConfig
 
 
 def reconstruct(
     images_dir: Path = typer.Argument(..., help="folder of reference photos"),
     out: Path = typer.Option(..., "--out", help="output folder (point_cloud.ply, summary.json, work/ cache)"),
-    preset: str = typer.Option("cpu", help="training preset: cpu, gpu, paper, test (SfM and pose: cpu or gpu)"),
+    preset: str = typer.Option("cpu", help="training preset: cpu, gpu, paper, test (SfM and pose index: gpu when training is on CUDA)"),
     colmap: Optional[Path] = typer.Option(None, "--colmap", help="use this COLMAP model instead of running SfM"),
 ) -> None:
     """Reconstruct a reference 3DGS scene from photos; writes point_cloud.ply and summary.json."""
     t0 = time.perf_counter()
-    stage = "gpu" if preset in ("gpu", "paper") else "cpu"
+    stage = "gpu" if TrainConfig.preset(preset).device == "cuda" else "cpu"   # SfM and pose index where training runs
     scene, _ = build_reference(images_dir, out / "work", colmap, sfm=stage, train=preset, pose=stage)
     out.mkdir(parents=True, exist_ok=True)
     scene.gaussians.save_ply(out / "point_cloud.ply")
