@@ -138,7 +138,7 @@ def refine_round(site, snapshot: str, outcome: OnlineOutcome, config: RoundConfi
     steps = config.refine_steps
     if steps is None:
         steps = change_config(config.change).fusion.refine_steps
-    state = outcome.state
+    state = outcome.state.fork()   # the online stage's (cached, persisted) result is not changed
     optimise(state, steps, progress="refining change masks")
     masks = state.masks()
     h, w = site.view().round_info(outcome.round).image_size
