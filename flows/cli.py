@@ -29,6 +29,7 @@ COMMAND_MODULES = [
     "flows.commands.pose",
     "flows.commands.detect",
     "flows.commands.campaign",
+    "flows.commands.view",
 ]
 
 for _name in COMMAND_MODULES:

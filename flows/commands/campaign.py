@@ -342,14 +342,19 @@ def retry(flow_run_id: str = typer.Argument(..., help="id of a failed reference-
     typer.echo(json.dumps(out, default=str))
 
 
-def export(site: str = typer.Argument(...), round: Optional[int] = typer.Option(None, "--round", help="scene after round N"),
-           ply: Path = typer.Option(..., "--ply", help="output .ply"), store: Optional[str] = STORE_OPT) -> None:
-    """Export the site's splat (now, or as it was after round N) as a 3DGS PLY file."""
-    s = _open_site(campaign_root(store), site)
-    g = s.reference_splat(round=round)
-    ply.parent.mkdir(parents=True, exist_ok=True)
-    g.save_ply(ply)
-    typer.echo(f"{ply}: {len(g)} Gaussians of site {site}" + (f" after round {round}" if round is not None else ""))
+def export(site: str = typer.Argument(...), out: Optional[Path] = typer.Argument(None, help="output .ply or .splat"),
+           round: Optional[int] = typer.Option(None, "--round", help="scene after round N"),
+           fmt: Optional[str] = typer.Option(None, "--format", help="ply | splat (default: OUT's suffix)"),
+           highlight_changes: bool = typer.Option(False, "--highlight-changes", help="round N's changes in magenta"),
+           ply: Optional[Path] = typer.Option(None, "--ply", help="output .ply (as OUT --format ply)"),
+           store: Optional[str] = STORE_OPT) -> None:
+    """Export the site's splat (now, or after round N) as 3DGS PLY or .splat (web splat viewers)."""
+    from flows.viewer import export_site
+
+    if (out is None) == (ply is None):
+        raise InputError("give the output file once: OUT (with --format ply|splat) or --ply FILE")
+    typer.echo(export_site(_open_site(campaign_root(store), site), out or ply, "ply" if ply else fmt, round,
+                           highlight_changes))
 
 
 # ---------------------------------------------------------------------------------------
