@@ -113,6 +113,22 @@ def test_export_splat_and_ply_with_highlighted_changes(store, tmp_path):
         export_site(site, tmp_path / "r1.obj")
 
 
+def test_round_selector_switches_the_scene_and_its_highlight(store):
+    from flows.viewer import SiteViewer
+
+    viewer = SiteViewer(CampaignStore(store).site(SITE), port=_free_port())
+    try:
+        assert viewer.round == 1 and viewer.selector.options == ("0", "1")
+        assert viewer.url.startswith("http://localhost:")
+        assert "330 changed" in viewer.caption.content
+        a = viewer.show(0)
+        assert len(a["centers"]) == 1600 and not a["highlighted"].any() and viewer.round == 0
+        viewer.highlight.value = False  # its callback redraws the selected round without highlight
+        assert not viewer.show(1)["highlighted"].any()
+    finally:
+        viewer.stop()
+
+
 def test_oscd_export_command(store, tmp_path):
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     run = [sys.executable, "-m", "flows.cli", "export", SITE, "--store", str(store)]
