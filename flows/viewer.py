@@ -16,7 +16,7 @@ from typing import Mapping
 import numpy as np
 import torch
 
-from oscd_core.errors import InputError, StoreError
+from oscd_core.errors import InputError, OscdError, StoreError
 from oscd_core.gaussians import C0, Gaussians, rgb_to_sh
 from storage.schema import numpy_to_gaussians
 
@@ -96,7 +96,7 @@ class SiteViewer:
         try:
             import viser
         except ImportError as exc:  # an optional dependency
-            raise StoreError("`oscd view` needs viser: pip install 'oscd[viewer]'") from exc
+            raise OscdError("`oscd view` needs viser: pip install 'oscd[viewer]' (or 'viser>=1.1,<2')") from exc
         self.site = site
         self.rounds = site.completed_rounds()
         first = latest_round(site) if round is None else round

@@ -236,9 +236,11 @@ def test_oscd_view_draws_the_splat_in_headless_chromium(store, tmp_path):
                                     f"--user-data-dir={tmp_path / 'profile'}", f"http://{url}"],
                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         tools = _DevTools(devtools_port)
-        t0, shot, seen, drawn_ms = time.monotonic(), None, 0, None
+        t0, shot, seen, drawn_ms, shots = time.monotonic(), None, 0, None, []
         while time.monotonic() - t0 < 40:
+            before = tools.evaluate("performance.now()")
             shot = tools.screenshot()
+            shots.append(before)
             seen = _magenta_pixels(shot)
             if seen > 200:  # the page's clock: ms since its navigation started
                 drawn_ms = tools.evaluate("performance.now()")
@@ -247,8 +249,10 @@ def test_oscd_view_draws_the_splat_in_headless_chromium(store, tmp_path):
         Image.fromarray(shot).save(tmp_path / "viewer.png")
         assert drawn_ms is not None, f"no highlighted splats drawn in 40 s; screenshot {tmp_path / 'viewer.png'}"
         load_ms = tools.evaluate("performance.getEntriesByType('navigation')[0].loadEventEnd")
+        not_yet = shots[-2] if len(shots) > 1 else 0.0  # the last screenshot without the splat began then
         print(f"viewer in headless Chromium: page loaded {load_ms / 1000:.2f} s, splat with its changes drawn "
-              f"{drawn_ms / 1000:.2f} s after navigation ({seen} magenta px)")
+              f"between {not_yet / 1000:.2f} and {drawn_ms / 1000:.2f} s after navigation "
+              f"({len(shots)} screenshots, {seen} magenta px)")
         assert tools.evaluate("document.querySelectorAll('canvas').length") >= 1
         assert shot.reshape(-1, 3).std(0).max() > 20  # not a blank page
         assert len(np.unique(shot.reshape(-1, 3)[::17], axis=0)) > 50
