@@ -32,6 +32,7 @@ COMMAND_MODULES = [
     "flows.commands.pose",
     "flows.commands.detect",
     "flows.commands.campaign",
+    "flows.commands.view",
 ]
 
 for _name in COMMAND_MODULES:
