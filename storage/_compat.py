@@ -10,11 +10,8 @@ from __future__ import annotations
 import logging
 import os
 from typing import Any
-from urllib.parse import urlparse
 
 import icechunk
-
-from oscd_core.errors import StoreError
 
 log = logging.getLogger(__name__)
 
@@ -41,41 +38,6 @@ def quiet_icechunk_logs() -> None:
 def commit(session: "icechunk.Session", message: str, metadata: dict[str, Any]) -> str:
     """Commit a writable session; works with both the 1.x and 2.x signatures."""
     return session.commit(message, metadata=metadata)
-
-
-def storage_for(url: str, storage_options: dict[str, Any] | None = None) -> "icechunk.Storage":
-    """An icechunk Storage for a local path, a file:// URL or an s3:// URL.
-
-    s3 URLs take `storage_options` as keyword arguments of `icechunk.s3_storage`
-    (region, endpoint_url, allow_http, anonymous, ...); credentials come from the
-    environment unless given there."""
-    opts = dict(storage_options or {})
-    parsed = urlparse(url)
-    if parsed.scheme in ("", "file"):
-        path = parsed.path if parsed.scheme == "file" else url
-        return icechunk.local_filesystem_storage(str(path))
-    if parsed.scheme == "s3":
-        bucket, prefix = parsed.netloc, parsed.path.strip("/")
-        if not bucket:
-            raise StoreError(f"object-store URL {url!r} has no bucket: use s3://BUCKET/PREFIX")
-        if not any(k in opts for k in ("access_key_id", "anonymous", "get_credentials")):
-            opts.setdefault("from_env", True)
-        return icechunk.s3_storage(bucket=bucket, prefix=prefix or None, **opts)
-    if parsed.scheme in ("gs", "gcs"):
-        bucket, prefix = parsed.netloc, parsed.path.strip("/")
-        if not any(k in opts for k in ("service_account_file", "bearer_token", "anonymous")):
-            opts.setdefault("from_env", True)
-        return icechunk.gcs_storage(bucket=bucket, prefix=prefix or None, **opts)
-    raise StoreError(f"unsupported store URL {url!r}: use a local folder, file://, s3:// or gs://")
-
-
-def is_local(url: str) -> bool:
-    return urlparse(url).scheme in ("", "file")
-
-
-def local_path(url: str) -> str:
-    parsed = urlparse(url)
-    return parsed.path if parsed.scheme == "file" else url
 
 
 ConflictError = getattr(icechunk, "ConflictError", icechunk.IcechunkError)

@@ -25,7 +25,7 @@ import zarr
 
 from oscd_core.errors import InputError, StoreError
 
-from . import _compat, schema
+from . import _compat, schema, urls
 from .lock import SiteLock
 from .queries import CommitInfo, RoundDiff, RoundInfo, RoundSummary, SiteInfo, SiteView
 from .schema import SplatWriteStats, StoreSettings, round_key, round_tag
@@ -43,25 +43,31 @@ def _now() -> str:
 # Campaign: a folder of sites
 # ---------------------------------------------------------------------------------------
 class CampaignStore:
-    """All sites of an inspection campaign under one root (local folder or s3://bucket/prefix).
+    """All sites of an inspection campaign under one root: a local folder, or an object
+    store as s3://bucket/prefix (AWS S3, MinIO, any S3-compatible server) or gs://bucket/prefix.
 
-    storage_options go to icechunk's s3/gcs storage (region, endpoint_url, ...).
+    storage_options go to icechunk's s3_storage / gcs_storage (endpoint_url, region,
+    access_key_id, ...); without them the environment gives them (AWS_ENDPOINT_URL_S3,
+    AWS_ACCESS_KEY_ID, ..., OSCD_STORAGE_OPTIONS; `urls.resolve_options`), which is how
+    flows, whose store parameter is a URL only, reach an object store.
     lock_dir: where site locks live; defaults to <root>/.locks for a local root and to
-    ~/.cache/oscd/locks/<hash> for an object store (which then guards one host only)."""
+    $XDG_CACHE_HOME/oscd/locks/<hash of the URL> (~/.cache/…) for an object store, which
+    then guards one host only."""
 
     def __init__(self, root: str | Path, storage_options: Mapping[str, Any] | None = None,
                  settings: StoreSettings | None = None, lock_dir: str | Path | None = None):
         self.root = str(root).rstrip("/") or "/"
-        self.local = _compat.is_local(self.root)
+        self.local = urls.is_local(self.root)
         self.storage_options = dict(storage_options or {})
         self.settings = settings or StoreSettings()
         if lock_dir is not None:
             self.lock_dir = Path(lock_dir)
         elif self.local:
-            self.lock_dir = Path(_compat.local_path(self.root)) / ".locks"
+            self.lock_dir = Path(urls.local_path(self.root)) / ".locks"
         else:
             digest = hashlib.sha1(self.root.encode()).hexdigest()[:12]
-            self.lock_dir = Path.home() / ".cache" / "oscd" / "locks" / digest
+            cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+            self.lock_dir = Path(cache) / "oscd" / "locks" / digest
         _compat.quiet_icechunk_logs()
 
     def __repr__(self) -> str:
@@ -71,24 +77,29 @@ class CampaignStore:
         return f"{self.root}/{site_id}"
 
     def _storage(self, site_id: str) -> icechunk.Storage:
-        return _compat.storage_for(self._site_url(site_id), self.storage_options)
+        return urls.storage_for(self._site_url(site_id), self.storage_options)
 
     def site_exists(self, site_id: str) -> bool:
         schema.check_name("site", site_id)
-        if self.local and not Path(_compat.local_path(self._site_url(site_id))).is_dir():
+        if self.local and not Path(urls.local_path(self._site_url(site_id))).is_dir():
             return False
-        return icechunk.Repository.exists(self._storage(site_id))
+        try:
+            return icechunk.Repository.exists(self._storage(site_id))
+        except icechunk.IcechunkError as exc:
+            reason = (str(exc).strip().splitlines() or ["?"])[0].lstrip("x ")   # icechunk adds a trace
+            raise StoreError(f"cannot read site {site_id!r} in {self.root}: {reason}; check the URL, the "
+                             "endpoint and the credentials (storage/design.md, \"Object stores\")") from None
 
     def list_sites(self) -> list[str]:
-        """Ids of the sites in this campaign, sorted."""
-        if not self.local:
-            raise StoreError(f"listing the sites of an object store ({self.root}) is not supported; "
-                             "open a site by its id")
-        root = Path(_compat.local_path(self.root))
-        if not root.is_dir():
-            return []
-        return sorted(p.name for p in root.iterdir()
-                      if p.is_dir() and not p.name.startswith((".", "_")) and self.site_exists(p.name))
+        """Ids of the sites in this campaign, sorted. On s3:// one LIST request (boto3,
+        `oscd[s3]`) plus one existence check per candidate; not supported on gs://."""
+        if self.local:
+            root = Path(urls.local_path(self.root))
+            names = [p.name for p in root.iterdir() if p.is_dir()] if root.is_dir() else []
+        else:
+            names = urls.object_children(self.root, self.storage_options)
+        return sorted(n for n in names if schema._NAME_RE.match(n)
+                      and self.site_exists(n))
 
     def create_site(self, site_id: str, name: str | None = None, cameras: Mapping | None = None,
                     attrs: Mapping | None = None, flow_run_id: str | None = None) -> "SiteStore":
@@ -100,7 +111,7 @@ class CampaignStore:
                 raise StoreError(f"site {site_id!r} already exists in {self.root}; choose another name "
                                  "or run rounds on the existing site")
             if self.local:
-                Path(_compat.local_path(self.root)).mkdir(parents=True, exist_ok=True)
+                Path(urls.local_path(self.root)).mkdir(parents=True, exist_ok=True)
             try:
                 repo = _compat.create_repository(self._storage(site_id))
             except icechunk.IcechunkError as exc:
@@ -115,7 +126,10 @@ class CampaignStore:
     def site(self, site_id: str) -> "SiteStore":
         """Open an existing site."""
         if not self.site_exists(site_id):
-            known = self.list_sites() if self.local else []
+            try:
+                known = self.list_sites()
+            except StoreError:   # an object store that cannot be listed
+                known = []
             hint = f"known sites: {', '.join(known)}" if known else "this campaign has no sites yet"
             raise StoreError(f"unknown site {site_id!r} in {self.root} ({hint}); create it first "
                              "(oscd site create)")
@@ -308,11 +322,12 @@ class SiteStore:
                 and isinstance(getattr(summary, k), int)}
 
     def disk_bytes(self) -> int:
-        """Bytes on disk of a local site repository."""
+        """Bytes stored for this site: files on disk, or objects under its prefix on s3://
+        (boto3, `oscd[s3]`); orphaned chunks of killed writers count until collected."""
         if not self.campaign.local:
-            raise StoreError("disk_bytes is only available for local stores")
+            return urls.object_bytes(self.campaign._site_url(self.id), self.campaign.storage_options)
         total = 0
-        for dirpath, _, files in os.walk(_compat.local_path(self.campaign._site_url(self.id))):
+        for dirpath, _, files in os.walk(urls.local_path(self.campaign._site_url(self.id))):
             for f in files:
                 total += os.path.getsize(os.path.join(dirpath, f))
         return total
