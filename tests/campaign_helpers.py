@@ -12,6 +12,7 @@ import atexit
 import functools
 import os
 import shutil
+import sys
 import tempfile
 from contextlib import ExitStack
 from pathlib import Path
@@ -100,3 +101,20 @@ def surveyed_store(dest: Path) -> Path:
 def round1_store(dest: Path) -> Path:
     """A store (copy) holding SITE with round 1 complete."""
     return _copy(_round1_template(), dest)
+
+
+def oscd(*args: str, capsys) -> tuple[int, str, str]:
+    """Run `oscd ARGS` in this process (same Prefect harness); (exit code, stdout, stderr)."""
+    from flows.cli import main
+
+    argv = sys.argv
+    sys.argv = ["oscd", *args]
+    code = 0
+    try:
+        main()
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else 1
+    finally:
+        sys.argv = argv
+    out, err = capsys.readouterr()
+    return code, out, err

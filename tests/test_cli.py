@@ -15,6 +15,7 @@ import cv2
 import pytest
 
 import campaign_helpers as ch
+from campaign_helpers import oscd
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -22,23 +23,6 @@ REPO = Path(__file__).resolve().parents[1]
 @pytest.fixture(scope="module", autouse=True)
 def _prefect():
     ch.prefect_harness()
-
-
-def oscd(*args: str, capsys) -> tuple[int, str, str]:
-    """Run `oscd ARGS` in this process (same Prefect harness); (exit code, stdout, stderr)."""
-    from flows.cli import main
-
-    argv = sys.argv
-    sys.argv = ["oscd", *args]
-    code = 0
-    try:
-        main()
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else 1
-    finally:
-        sys.argv = argv
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def assert_user_error(code: int, err: str, *needles: str) -> None:
