@@ -98,8 +98,7 @@ class CampaignStore:
             names = [p.name for p in root.iterdir() if p.is_dir()] if root.is_dir() else []
         else:
             names = urls.object_children(self.root, self.storage_options)
-        return sorted(n for n in names if schema._NAME_RE.match(n)
-                      and self.site_exists(n))
+        return sorted(n for n in names if schema._NAME_RE.match(n) and self.site_exists(n))
 
     def create_site(self, site_id: str, name: str | None = None, cameras: Mapping | None = None,
                     attrs: Mapping | None = None, flow_run_id: str | None = None) -> "SiteStore":

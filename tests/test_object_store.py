@@ -64,6 +64,7 @@ def s3(tmp_path_factory):
     logging.getLogger("werkzeug").setLevel(logging.ERROR)
     server = moto_server.ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
     server.start()
+    # moto's ThreadedMotoServer exposes no middleware hook: wrap its werkzeug server's app
     gate = server._server.app = RefGate(server._server.app)
     host, port = server.get_host_and_port()
     endpoint = f"http://{host}:{port}"
@@ -198,7 +199,7 @@ inspection_round(ch.SITE, sys.argv[1], sys.argv[2], change=ch.CHANGE, refine_ste
 """
 
 
-def test_writer_killed_mid_commit_leaves_the_last_commit(s3, surveyed):
+def test_writer_killed_mid_commit_leaves_the_last_commit(s3, surveyed, tmp_path):
     """A round's writer (the inspection_round flow in a subprocess, reporting to this
     session's Prefect API) is SIGKILLed while it commits its first batch of masks."""
     from prefect.settings import PREFECT_API_URL
@@ -212,10 +213,11 @@ def test_writer_killed_mid_commit_leaves_the_last_commit(s3, surveyed):
     gate.passes = 1          # the round's "start" commit goes through, its first batch is held
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), str(REPO / "tests")]),
            "PREFECT_API_URL": str(PREFECT_API_URL.value()), "OMP_NUM_THREADS": "1"}   # as conftest.py
-    proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(images), ROOT], env=env,
-                            stderr=subprocess.PIPE)
+    log = tmp_path / "writer.log"
+    with open(log, "wb") as err:
+        proc = subprocess.Popen([sys.executable, "-c", _KILLED_WRITER, str(images), ROOT], env=env, stderr=err)
     try:
-        assert gate.held.wait(150), proc.stderr.read().decode()[-3000:] if proc.poll() is not None else "no commit"
+        assert gate.held.wait(150), log.read_text()[-3000:]
         start = site.history()[0]         # the last commit, made by the writer
         holder = site.lock_holder()
         assert holder and holder["pid"] == proc.pid
