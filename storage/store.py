@@ -11,7 +11,6 @@ while a round runs. One writer per site at a time (`storage.lock.SiteLock`).
 from __future__ import annotations
 
 import datetime as _dt
-import hashlib
 import logging
 import os
 from collections.abc import Iterator, Mapping, Sequence
@@ -50,9 +49,9 @@ class CampaignStore:
     access_key_id, ...); without them the environment gives them (AWS_ENDPOINT_URL_S3,
     AWS_ACCESS_KEY_ID, ..., OSCD_STORAGE_OPTIONS; `urls.resolve_options`), which is how
     flows, whose store parameter is a URL only, reach an object store.
-    lock_dir: where site locks live; defaults to <root>/.locks for a local root and to
-    $XDG_CACHE_HOME/oscd/locks/<hash of the URL> (~/.cache/…) for an object store, which
-    then guards one host only."""
+    lock_dir: where site locks live; defaults to `<urls.local_state_dir(root)>/.locks`: the
+    root itself for a local folder, $XDG_CACHE_HOME/oscd/remote/<hash of the URL> (~/.cache/…)
+    for an object store, where the lock then guards one host only."""
 
     def __init__(self, root: str | Path, storage_options: Mapping[str, Any] | None = None,
                  settings: StoreSettings | None = None, lock_dir: str | Path | None = None):
@@ -60,14 +59,7 @@ class CampaignStore:
         self.local = urls.is_local(self.root)
         self.storage_options = dict(storage_options or {})
         self.settings = settings or StoreSettings()
-        if lock_dir is not None:
-            self.lock_dir = Path(lock_dir)
-        elif self.local:
-            self.lock_dir = Path(urls.local_path(self.root)) / ".locks"
-        else:
-            digest = hashlib.sha1(self.root.encode()).hexdigest()[:12]
-            cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-            self.lock_dir = Path(cache) / "oscd" / "locks" / digest
+        self.lock_dir = Path(lock_dir) if lock_dir is not None else urls.local_state_dir(self.root) / ".locks"
         _compat.quiet_icechunk_logs()
 
     def __repr__(self) -> str:

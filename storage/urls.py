@@ -7,10 +7,12 @@ storage/design.md ("Object stores") says how to point a campaign at S3, MinIO or
 
 from __future__ import annotations
 
+import hashlib
 import inspect
 import json
 import os
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 from urllib.parse import urlparse
 
@@ -26,6 +28,16 @@ def is_local(url: str) -> bool:
 def local_path(url: str) -> str:
     parsed = urlparse(url)
     return parsed.path if parsed.scheme == "file" else url
+
+
+def local_state_dir(url: str) -> Path:
+    """Where a campaign keeps what stays on this host (site locks, Prefect's home): the
+    folder itself for a local root, else $XDG_CACHE_HOME/oscd/remote/<hash of the URL>
+    (default ~/.cache/...), so two campaigns on one host never share them."""
+    if is_local(url):
+        return Path(local_path(url))
+    cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(cache) / "oscd" / "remote" / hashlib.sha1(url.rstrip("/").encode()).hexdigest()[:12]
 
 
 def _option_names(scheme: str) -> set[str]:

@@ -22,6 +22,7 @@ import typer
 
 from oscd_core.config import apply_overrides, parse_assignments
 from oscd_core.errors import InputError, OscdError, StoreError
+from storage.urls import local_state_dir
 
 log = logging.getLogger(__name__)
 
@@ -49,10 +50,6 @@ def campaign_root(store: Optional[str]) -> str:
     return root
 
 
-def _is_local(root: str) -> bool:
-    return "://" not in root
-
-
 class _DropUserErrors(logging.Filter):
     """Prefect logs a failed run's exception with its traceback; for a user error the CLI
     prints one line instead."""
@@ -64,8 +61,8 @@ class _DropUserErrors(logging.Filter):
 
 def prefect_env(root: str) -> None:
     """Zero-setup Prefect for this campaign; call before the first `import prefect`."""
-    if _is_local(root) and "PREFECT_HOME" not in os.environ and "PREFECT_API_URL" not in os.environ:
-        os.environ["PREFECT_HOME"] = str(Path(root) / ".prefect")
+    if "PREFECT_HOME" not in os.environ and "PREFECT_API_URL" not in os.environ:
+        os.environ["PREFECT_HOME"] = str(local_state_dir(root) / ".prefect")
     if os.environ.get("PREFECT_HOME"):
         Path(os.environ["PREFECT_HOME"]).expanduser().mkdir(parents=True, exist_ok=True)
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
