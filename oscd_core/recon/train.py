@@ -5,7 +5,10 @@ Loss 0.8·L1 + 0.2·(1 − SSIM); Adam with the paper's per-parameter learning r
 control (clone small / split large Gaussians whose mean view-space gradient exceeds a
 threshold, prune transparent and oversized ones), periodic opacity reset, SH degree
 raised step by step. Presets: `cpu` (small images and schedule for a 2-core machine),
-`paper` (the 30k-iteration schedule). One entry: `train_reference`.
+`paper` (the 30k-iteration schedule). One entry: `train_reference`; `Trainer` is the
+reusable optimiser state, which can also train a subset of a set (the scene update,
+METHOD.md §5): rows outside `active` are frozen (gradients and Adam moments zeroed for
+the parameters named frozen) and density control and opacity resets never touch them.
 """
 
 from __future__ import annotations
@@ -99,7 +102,8 @@ class TrainResult:
     heldout_views: list[int]
 
 
-def _resize(image: np.ndarray, camera: Camera, max_side: int) -> tuple[torch.Tensor, Camera]:
+def resize_view(image: np.ndarray, camera: Camera, max_side: int) -> tuple[torch.Tensor, Camera]:
+    """The image (as a float32 tensor) and its camera, downscaled to at most `max_side`."""
     import cv2
 
     h, w = image.shape[:2]
@@ -119,15 +123,25 @@ def scene_extent(cameras: Sequence[Camera]) -> float:
     return float(1.1 * max(np.linalg.norm(c - c.mean(0), axis=1).max(), 1e-3))
 
 
-class _Trainer:
-    """Parameters + Adam state + density-control statistics of one training run."""
+class Trainer:
+    """Parameters + Adam state + density-control statistics of one training run.
+
+    `active` (N bool, default all): rows that density control, pruning and opacity
+    resets may touch; new rows (clones, splits) are active. Inactive rows are frozen
+    in the parameters `frozen_params` (default all): `mask_frozen()` zeroes their
+    gradients and Adam moments, so an Adam step leaves them bit for bit unchanged.
+    `next_id`: the first id densification may hand out (default: the set's max + 1)."""
 
     NAMES = ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest")
+    GEOMETRY = ("means", "log_scales", "quats", "opacity_logits")
 
-    def __init__(self, g: Gaussians, cfg: TrainConfig, extent: float):
+    def __init__(self, g: Gaussians, cfg: TrainConfig, extent: float, active: torch.Tensor | None = None,
+                 frozen_params: Sequence[str] = NAMES, next_id: int | None = None):
         self.cfg, self.extent = cfg, extent
         self.ids = g.ids.clone()
-        self.next_id = g.next_id()
+        self.next_id = max(g.next_id(), 0 if next_id is None else int(next_id))
+        self.active = torch.ones(len(g), dtype=torch.bool) if active is None else active.clone().bool()
+        self.frozen_params = tuple(frozen_params)
         self.p = {
             "means": g.means, "log_scales": g.log_scales, "quats": g.quats,
             "opacity_logits": g.opacity_logits, "sh_dc": g.sh[:, :1], "sh_rest": g.sh[:, 1:],
@@ -146,6 +160,24 @@ class _Trainer:
 
     def __len__(self) -> int:
         return self.p["means"].shape[0]
+
+    @torch.no_grad()
+    def mask_frozen(self) -> None:
+        """Zero the gradients and Adam moments of the frozen rows (call between backward
+        and `opt.step()`): with both zero, Adam's update of those rows is exactly 0."""
+        frozen = ~self.active
+        if not frozen.any():
+            return
+        for group in self.opt.param_groups:
+            if group["name"] not in self.frozen_params:
+                continue
+            param = group["params"][0]
+            if param.grad is not None:
+                param.grad[frozen] = 0.0
+            st = self.opt.state.get(param)
+            if st:
+                st["exp_avg"][frozen] = 0.0
+                st["exp_avg_sq"][frozen] = 0.0
 
     def _reset_stats(self) -> None:
         n = len(self)
@@ -195,9 +227,11 @@ class _Trainer:
             group["params"][0] = param
             self.p[name] = param
         ids = self.ids if keep is None else self.ids[keep]
+        active = self.active if keep is None else self.active[keep]
         if new_ids is not None:
             ids = torch.cat([ids, new_ids])
-        self.ids = ids
+            active = torch.cat([active, torch.ones(len(new_ids), dtype=torch.bool)])
+        self.ids, self.active = ids, active
 
     def _new_ids(self, n: int) -> torch.Tensor:
         ids = torch.arange(self.next_id, self.next_id + n, dtype=torch.int64)
@@ -208,7 +242,7 @@ class _Trainer:
     def densify_and_prune(self, prune_big: bool) -> None:
         c = self.cfg
         avg = self.grad_accum / self.denom.clamp_min(1)
-        big_grad = avg >= c.densify_grad_threshold
+        big_grad = (avg >= c.densify_grad_threshold) & self.active
         scales = self.p["log_scales"].detach().exp()
         max_scale = scales.max(1).values
         small = max_scale <= c.percent_dense * self.extent
@@ -244,11 +278,12 @@ class _Trainer:
         keep = torch.ones(len(self), dtype=torch.bool)
         keep[:n][split] = False
         opac = torch.sigmoid(self.p["opacity_logits"].detach())
-        keep &= opac >= c.prune_opacity
+        prunable = self.active.clone()
+        keep &= (opac >= c.prune_opacity) | ~prunable
         if prune_big:
             radii = torch.cat([self.max_radii, torch.zeros(len(self) - n)])
             world = self.p["log_scales"].detach().exp().max(1).values
-            keep &= ~((radii > c.prune_screen_radius) | (world > c.prune_world_scale * self.extent))
+            keep &= ~((radii > c.prune_screen_radius) | (world > c.prune_world_scale * self.extent)) | ~prunable
         if len(self) and not keep.all():
             if keep.sum() == 0:
                 keep[opac.argmax()] = True
@@ -257,14 +292,19 @@ class _Trainer:
 
     @torch.no_grad()
     def reset_opacity(self) -> None:
+        """Clamp the opacity of the active rows to 0.01 (3DGS's periodic reset)."""
         o = self.p["opacity_logits"]
-        o.copy_(torch.minimum(o, torch.logit(torch.tensor(0.01))))
+        a = self.active
+        o[a] = torch.minimum(o[a], torch.logit(torch.tensor(0.01)))
         for group in self.opt.param_groups:
             if group["name"] == "opacity_logits":
                 st = self.opt.state.get(group["params"][0])
                 if st:
-                    st["exp_avg"].zero_()
-                    st["exp_avg_sq"].zero_()
+                    st["exp_avg"][a] = 0.0
+                    st["exp_avg_sq"][a] = 0.0
+
+
+_Trainer = Trainer   # the name the tests used before the trainer became public
 
 
 def split_views(n: int, holdout_every: int) -> tuple[list[int], list[int]]:
@@ -287,7 +327,7 @@ def train_reference(images: Sequence[np.ndarray], cameras: Sequence[Camera], poi
         raise ReconstructionError("no sparse points to initialise the Gaussians from")
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    data = [_resize(np.asarray(img, dtype=np.float32), cam, cfg.max_side) for img, cam in zip(images, cameras)]
+    data = [resize_view(np.asarray(img, dtype=np.float32), cam, cfg.max_side) for img, cam in zip(images, cameras)]
     train_idx, held_idx = split_views(len(data), cfg.holdout_every)
     extent = scene_extent([c for _, c in data])
     if init is None:
@@ -295,7 +335,7 @@ def train_reference(images: Sequence[np.ndarray], cameras: Sequence[Camera], poi
                                   scale_factor=cfg.init_scale)
     else:
         g = init.detach().with_degree(cfg.sh_degree)
-    tr = _Trainer(g, cfg, extent)
+    tr = Trainer(g, cfg, extent)
     bg = torch.tensor(cfg.background, dtype=torch.float32)
     t0 = time.perf_counter()
     order: list[int] = []
