@@ -1,0 +1,102 @@
+"""Settings of the change-guided scene update (METHOD.md §5), with named presets.
+
+`cpu`: this project's 2-core machines (numba rasteriser, short schedules, our rules);
+`gpu`: the same rules with the paper's iteration counts on CUDA; `paper`: the official
+code's rules (removal by any weight ≥ 1/255 at > 1 changed pixel, every Gaussian's
+opacity reset, colours of all Gaussians adapt, no replay, no exposure model) at the
+`cpu` schedule, so the benchmark compares rules and not budgets.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+from ..config import preset_values
+
+
+class UpdateConfig(BaseModel):
+    """Every constant of the update is a named field; presets in `UPDATE_PRESETS`."""
+
+    # --- 1. masks
+    dilate_px: int = Field(23, description="ellipse kernel (px) that dilates masks into reconstruction targets")
+    erode_px: int = Field(5, description="ellipse kernel (px) that erodes masks for removal decisions (0: none)")
+    # --- 2. new geometry
+    max_side: int = Field(320, description="frames are processed at most this large (longer side)")
+    triangulate: bool = Field(True, description="seed new Gaussians from XFeat matches inside the dilated masks")
+    feature_preset: str = Field("cpu", description="oscd_core.features preset of the XFeat keypoints")
+    min_cossim: float = Field(0.82, description="mutual-NN cosine similarity of a match")
+    max_reproj_px: float = Field(2.0, description="a triangulated point's max reprojection error")
+    min_parallax_deg: float = Field(1.0, description="min angle between the two rays of a triangulated point")
+    carve_samples: int = Field(400, description="masked pixels per view sampled by the space-carving fallback")
+    carve_depths: int = Field(48, description="depths along each sampled ray tested by the carving fallback")
+    carve_min_fraction: float = Field(0.8, description="a carved point lies in the masks of ≥ this share of views seeing it")
+    max_new_points: int = Field(4000, description="cap of seed points (subsampled, seeded)")
+    learn_new_positions: bool = Field(True, description="new Gaussians' means are trained (the official code "
+                                                         "freezes them by accident)")
+    new_init_opacity: float = 0.1
+    new_init_scale: float = Field(0.5, description="initial size × mean distance to 3 neighbours")
+    # --- 3. selective reconstruction
+    selective_iterations: int = Field(300, description="training steps of the new Gaussians alone on I·dilate(M)")
+    selective_max_gaussians: int = Field(20_000, description="densification cap of the new Gaussians")
+    densify_every: int = 50
+    densify_from: int = 50
+    densify_grad_threshold: float = 2e-4
+    lr_means: float = Field(4e-4, description="× scene extent, decays ×0.01 over a phase")
+    lambda_dssim: float = 0.2
+    # --- 4. removal
+    removal_rule: Literal["ours", "paper"] = "ours"
+    removal_min_weight: float = Field(1.0 / 255, description="a blending weight counts as a contribution above this")
+    paper_min_pixels: int = Field(2, description="paper rule: removed at ≥ this many changed pixels (official: > 1)")
+    dominant_fraction: float = Field(0.5, description="ours: a Gaussian is front-most at a pixel when the weight "
+                                                      "accumulated before it is below this")
+    depth_tolerance: float = Field(0.05, description="ours: relative depth margin; behind the new surface by "
+                                                     "more than this = hidden, kept")
+    new_alpha_min: float = Field(0.5, description="ours: a pixel's new surface counts where the new Gaussians' alpha exceeds this")
+    min_views: int = Field(2, description="ours: removal needs votes from at least this many views")
+    min_view_fraction: float = Field(0.3, description="ours: ... and from this share of the views that see it")
+    min_pixels_per_view: int = Field(2, description="ours: front-most changed pixels that make one view's vote")
+    rim_view_fraction: float = Field(0.7, description="ours: share of voting views at the un-eroded masks that "
+                                                      "removes a Gaussian at a mask's rim")
+    remnant_neighbours: int = Field(8, description="ours: neighbours that decide a never-front-most Gaussian's fate")
+    remnant_fraction: float = Field(0.5, description="ours: ... removed when this share of them is removed")
+    remnant_passes: int = Field(3, description="ours: rounds of the remnant rule (0: off)")
+    # --- 5. restricted global optimisation
+    global_iterations: int = Field(100, description="steps of the merged scene on all training frames")
+    active_min_weight: float = Field(1.0 / 255, description="a Gaussian with this weight at a dilated changed "
+                                                            "pixel in any view is 'in the changed region'")
+    freeze_unchanged: bool = Field(True, description="Gaussians outside the changed region keep their geometry "
+                                                     "bit for bit (False: the official code trains every Gaussian)")
+    adapt_color: bool = Field(True, description="Gaussians outside the change may adapt their colour (SH)")
+    reset_all_opacity: bool = Field(False, description="official code: reset every Gaussian's opacity")
+    opacity_reset_at: int = Field(0, description="global step of the one opacity reset (0: none)")
+    exposure_model: bool = Field(True, description="per-image colour gain + bias absorbs per-view exposure flicker")
+    lr_exposure: float = 1e-3
+    replay_every: int = Field(4, description="every k-th global step also replays a reference view (0: no replay)")
+    replay_weight: float = Field(0.5, description="weight of the replay loss")
+    replay_active_alpha: float = Field(0.05, description="replay ignores pixels where changed-region Gaussians exceed this alpha")
+    # --- runtime
+    sh_degree: int | None = Field(None, description="SH degree of the result (None: the reference's)")
+    backend: str = "numba"
+    device: str = "cpu"
+    seed: int = 0
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "UpdateConfig":
+        return cls(**{**preset_values(UPDATE_PRESETS, name, "update"), **overrides})
+
+
+UPDATE_PRESETS: dict[str, dict] = {
+    # 2-core CPU: 320-px frames, 300 selective + 100 global steps, our rules
+    "cpu": {},
+    # data-centre GPU: full-size frames, the paper's budget, our rules
+    "gpu": {"max_side": 1008, "selective_iterations": 3000, "global_iterations": 1000, "carve_samples": 2000,
+            "max_new_points": 20_000, "selective_max_gaussians": 200_000, "opacity_reset_at": 500,
+            "densify_every": 100, "densify_from": 100, "feature_preset": "gpu", "backend": "gsplat",
+            "device": "cuda"},
+    # the official code's rules at the `cpu` schedule (the benchmark's method (c))
+    "paper": {"removal_rule": "paper", "erode_px": 0, "freeze_unchanged": False, "reset_all_opacity": True, "opacity_reset_at": 50,
+              "exposure_model": False, "replay_every": 0,
+              "learn_new_positions": False},
+}

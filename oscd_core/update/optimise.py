@@ -1,0 +1,151 @@
+"""Restricted global optimisation of the merged scene (METHOD.md §5, steps 4–5).
+
+R_inf = (R_ref minus removed) ∪ new, trained on all the round's training frames.
+Gaussians that touch no dilated changed pixel in any view ("inactive") keep their
+geometry bit for bit (gradients and Adam moments zeroed) and may only adapt colour;
+densification, pruning and opacity resets touch only the changed region. A per-image
+colour gain + bias absorbs exposure flicker (identity at unseen poses). Replay: every
+k-th step one reference view is rendered and supervised by the reference's own render
+at that pose, outside the pixels of the changed region, through one learned colour
+affine (the round's lighting differs from the survey's), so unchanged parts do not drift.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from ..camera import Camera
+from ..gaussians import Gaussians
+from ..recon.losses import l1, photometric_loss, ssim_map
+from ..recon.train import Trainer
+from ..render import blend_weights, rasterize
+from .config import UpdateConfig
+from .selective import phase_config
+
+log = logging.getLogger(__name__)
+
+
+def changed_region(gaussians: Gaussians, cameras: Sequence[Camera], masks: Sequence[np.ndarray],
+                   min_weight: float) -> torch.Tensor:
+    """N bool: Gaussians with a blending weight ≥ min_weight at a masked pixel of any view."""
+    hit = torch.zeros(len(gaussians), dtype=torch.bool)
+    for cam, mask in zip(cameras, masks):
+        if not mask.any():
+            continue
+        bw = blend_weights(gaussians, cam, min_weight=min_weight)
+        m = torch.from_numpy(np.ascontiguousarray(mask, bool).reshape(-1))
+        hit[bw.gaussian[m[bw.pixel]]] = True
+    return hit
+
+
+class ColorAffine(torch.nn.Module):
+    """Per-image colour gain and bias, c' = g ⊙ c + b (identity at the start)."""
+
+    def __init__(self, n: int):
+        super().__init__()
+        self.gain = torch.nn.Parameter(torch.ones(n, 3))
+        self.bias = torch.nn.Parameter(torch.zeros(n, 3))
+
+    def forward(self, color: torch.Tensor, i: int) -> torch.Tensor:
+        return color * self.gain[i] + self.bias[i]
+
+
+@dataclass
+class ReplayView:
+    """A reference pose, the reference's render there and the pixels replay supervises."""
+
+    camera: Camera
+    target: torch.Tensor      # H×W×3
+    keep: torch.Tensor        # H×W bool: outside the changed region
+
+
+def replay_views(reference: Gaussians, changed_ref: torch.Tensor, new: Gaussians, cameras: Sequence[Camera],
+                 config: UpdateConfig) -> list[ReplayView]:
+    """Renders of the reference at `cameras`; pixels covered (alpha > replay_active_alpha)
+    by changed or removed reference Gaussians or by the new ones are left out."""
+    views = []
+    with torch.no_grad():
+        for cam in cameras:
+            out = rasterize(reference, cam, backend=config.backend)
+            ind = rasterize(reference, cam, backend=config.backend,
+                            override_color=changed_ref.float()[:, None]).color[..., 0]
+            if len(new):
+                ind = ind + rasterize(new, cam, backend=config.backend).alpha
+            views.append(ReplayView(cam, out.color.clamp(0, 1), ind <= config.replay_active_alpha))
+    return views
+
+
+def _masked_loss(render: torch.Tensor, target: torch.Tensor, keep: torch.Tensor, lambda_dssim: float) -> torch.Tensor:
+    w = keep.float()
+    denom = w.sum().clamp_min(1.0)
+    l1m = ((render - target).abs().mean(-1) * w).sum() / denom
+    dssim = ((1 - ssim_map(render, target)) * w).sum() / denom
+    return (1 - lambda_dssim) * l1m + lambda_dssim * dssim
+
+
+def optimise_merged(merged: Gaussians, active: torch.Tensor, targets: Sequence[torch.Tensor],
+                    cameras: Sequence[Camera], extent: float, config: UpdateConfig, next_id: int,
+                    replay: Sequence[ReplayView] = (), progress: bool = True) -> tuple[Gaussians, int, torch.Tensor]:
+    """Train the merged set on the frames; returns (Gaussians, next free id, N bool
+    'colour changed' over the result's rows)."""
+    if config.global_iterations <= 0:
+        return merged, next_id, torch.zeros(len(merged), dtype=torch.bool)
+    tcfg = phase_config(config, config.global_iterations, len(merged) + config.selective_max_gaussians,
+                        merged.sh_degree)
+    if not config.freeze_unchanged:
+        active = torch.ones(len(merged), dtype=torch.bool)
+    frozen = Trainer.GEOMETRY + (() if config.adapt_color else ("sh_dc", "sh_rest"))
+    tr = Trainer(merged, tcfg, extent, active=active, frozen_params=frozen, next_id=next_id)
+    expo = ColorAffine(len(targets))
+    replay_affine = ColorAffine(1)
+    extra = list(replay_affine.parameters()) + (list(expo.parameters()) if config.exposure_model else [])
+    opt_extra = torch.optim.Adam(extra, lr=config.lr_exposure)
+    rng = np.random.default_rng(config.seed + 1)
+    bg = torch.zeros(3)
+    order: list[int] = []
+    bar = tqdm(range(1, tcfg.iterations + 1), desc="update: global optimisation", disable=not progress, leave=False)
+    for step in bar:
+        tr.set_means_lr(step)
+        if not order:
+            order = list(rng.permutation(len(targets)))
+        i = order.pop()
+        cam = cameras[i]
+        out = rasterize(tr.gaussians(), cam, backend=config.backend, background=bg)
+        color = expo(out.color, i) if config.exposure_model else out.color
+        loss = photometric_loss(color, targets[i], config.lambda_dssim)
+        tr.opt.zero_grad(set_to_none=True)
+        opt_extra.zero_grad(set_to_none=True)
+        loss.backward()
+        with torch.no_grad():
+            if step <= tcfg.densify_until:
+                tr.add_stats(out, cam.width, cam.height)
+        if replay and config.replay_every > 0 and step % config.replay_every == 0:
+            rv = replay[(step // config.replay_every) % len(replay)]
+            rout = rasterize(tr.gaussians(), rv.camera, backend=config.backend, background=bg)
+            rloss = config.replay_weight * _masked_loss(replay_affine(rout.color, 0), rv.target, rv.keep,
+                                                        config.lambda_dssim)
+            rloss.backward()
+        tr.mask_frozen()
+        tr.opt.step()
+        opt_extra.step()
+        if tcfg.densify_from <= step <= tcfg.densify_until and step % tcfg.densify_every == 0:
+            tr.densify_and_prune(prune_big=False)
+        if config.opacity_reset_at and step == config.opacity_reset_at:
+            if config.reset_all_opacity:
+                kept, tr.active = tr.active, torch.ones(len(tr), dtype=torch.bool)
+                tr.reset_opacity()
+                tr.active = kept
+            else:
+                tr.reset_opacity()
+        if step % 25 == 0:
+            bar.set_postfix(loss=f"{loss.item():.4f}", n=len(tr))
+    g = tr.gaussians().detach()
+    log.info("update: global optimisation, %d → %d Gaussians (%d in the changed region) in %d steps",
+             len(merged), len(g), int(tr.active.sum()), tcfg.iterations)
+    return g, tr.next_id, tr.active.clone()

@@ -1,0 +1,207 @@
+"""Change-guided scene update (METHOD.md §5) on a hand-built scene with exact ground truth.
+
+The reference is a textured ground of flat Gaussians plus box B; the round removes B
+and adds box A, and dims the light by 10 %. Inference images are renders of the true
+new scene, masks the exact first-hit silhouettes of A (after) and B (before).
+"""
+
+import numpy as np
+import pytest
+import torch
+
+from oscd_core.camera import Camera
+from oscd_core.gaussians import Gaussians, rgb_to_sh
+from oscd_core.metrics import psnr
+from oscd_core.render import blend_weights, rasterize
+from oscd_core.update import UpdateConfig, update_scene
+from oscd_core.update.masks import dilate_mask, erode_mask, update_masks
+from oscd_core.update.removal import select_removed
+from oscd_core.update.seed import seed_new_geometry
+
+A_CENTER, B_CENTER, HALF = np.array([-0.6, -0.3]), np.array([0.8, 0.5]), 0.25
+GEOMETRY = ("means", "log_scales", "quats", "opacity_logits")
+
+
+def blob(centers, colors, scale, opacity_logit=4.0):
+    n = len(centers)
+    sh = torch.zeros(n, 1, 3)
+    sh[:, 0] = rgb_to_sh(torch.as_tensor(colors, dtype=torch.float32))
+    s = torch.as_tensor(scale, dtype=torch.float32).expand(n, 3)
+    return Gaussians(torch.as_tensor(centers, dtype=torch.float32), torch.log(s).clone(),
+                     torch.tensor([1.0, 0, 0, 0]).repeat(n, 1), torch.full((n,), opacity_logit), sh,
+                     torch.zeros(n, dtype=torch.int64))
+
+
+def ground(rng, step=0.08, half=2.0):
+    xs = np.arange(-half, half + 1e-9, step)
+    X, Y = np.meshgrid(xs, xs)
+    checker = (np.floor(X.ravel() / 0.32) + np.floor(Y.ravel() / 0.32)) % 2
+    col = 0.25 + 0.4 * checker[:, None] + rng.uniform(-0.15, 0.15, (X.size, 3))
+    return blob(np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1), col.clip(0, 1), [step * 0.7, step * 0.7, 0.01])
+
+
+def box(rng, center_xy, base_rgb, size=2 * HALF, step=0.05):
+    """The four sides and the top of a box standing on the ground (no underside)."""
+    g = np.arange(-size / 2, size / 2 + 1e-9, step)
+    pts = []
+    for a in g:
+        for b in g:
+            for f in (-size / 2, size / 2):
+                pts += [(a, f, b), (f, a, b)] + ([(a, b, f)] if f > 0 else [])
+    p = np.unique(np.round(np.array(pts), 6), axis=0) + [center_xy[0], center_xy[1], size / 2]
+    col = np.asarray(base_rgb) + rng.uniform(-0.2, 0.2, (len(p), 3))
+    return blob(p, col.clip(0, 1), [step * 0.7] * 3)
+
+
+def ring_cameras(n=8, w=120, h=90, radius=3.2, height=2.2):
+    cams = []
+    for i in range(n):
+        a = 2 * np.pi * i / n + 0.3
+        eye = [radius * np.cos(a), radius * np.sin(a), height]
+        cams.append(Camera.look_at(eye, [0, 0, 0.2], [0, 0, 1], 0.9 * w, 0.9 * w, w / 2, h / 2, w, h))
+    return cams
+
+
+def indicator(g, rows, cam):
+    v = torch.zeros(len(g), 1)
+    v[rows] = 1.0
+    return rasterize(g, cam, backend="numba", override_color=v).color[..., 0]
+
+
+@pytest.fixture(scope="module")
+def scene():
+    rng = np.random.default_rng(0)
+    gr = ground(rng)
+    A = box(rng, A_CENTER, (0.85, 0.3, 0.1))
+    B = box(rng, B_CENTER, (0.1, 0.3, 0.85))
+    ng = len(gr)
+    ref = Gaussians.concat([gr, B])
+    ref.ids = torch.arange(len(ref))
+    post = Gaussians.concat([gr, A])
+    cams = ring_cameras()
+    frames, masks, occluded = [], [], torch.zeros(ng, dtype=torch.bool)
+    with torch.no_grad():
+        for c in cams:
+            image = (0.9 * rasterize(post, c, backend="numba").color).clamp(0, 1).numpy()
+            in_a = indicator(post, slice(ng, None), c) > 0.5
+            in_b = indicator(ref, slice(ng, None), c) > 0.5
+            frames.append((image, c))
+            masks.append((in_a | in_b).numpy())
+            # ground Gaussians that A hides in this view ("behind the added object")
+            bw = blend_weights(gr, c, min_weight=1 / 255)
+            occluded[bw.gaussian[in_a.reshape(-1)[bw.pixel]]] = True
+    A_new = A.detach()
+    A_new.ids = torch.arange(len(ref), len(ref) + len(A))
+    return {"ref": ref, "n_ground": ng, "n_b": len(B), "A": A_new, "frames": frames, "masks": masks,
+            "cams": cams, "behind_a": occluded}
+
+
+CONFIG = UpdateConfig.preset("cpu", dilate_px=7, erode_px=5, selective_iterations=150, global_iterations=40,
+                             max_new_points=1500)
+
+
+@pytest.fixture(scope="module")
+def updated(scene):
+    return update_scene(scene["ref"], scene["frames"], scene["masks"], CONFIG, next_id=50_000, progress=False)
+
+
+def footprint_distance(means, center):
+    return np.abs(means[:, :2] - center).max(1) - HALF
+
+
+def test_masks_dilate_for_targets_and_erode_for_removal():
+    m = np.zeros((60, 60), bool)
+    m[20:40, 20:40] = True
+    d, e = update_masks(m, 23, 5)
+    assert d.sum() > m.sum() > e.sum() > 0 and (d >= m).all() and (e <= m).all()
+    assert d[30, 39 + 11] and not d[30, 39 + 12]           # 23×23 ellipse: radius 11
+    assert (dilate_mask(m, 1) == m).all() and (erode_mask(m, 0) == m).all()
+
+
+def test_seed_points_lie_in_the_changed_volumes(scene):
+    cams, images = scene["cams"], [f for f, _ in scene["frames"]]
+    masks = [dilate_mask(m, 7) for m in scene["masks"]]
+    depth = []
+    with torch.no_grad():
+        for c in cams:
+            out = rasterize(scene["ref"], c, backend="numba")
+            depth.append((out.depth / out.alpha.clamp_min(1e-6)).numpy())
+    seeds = seed_new_geometry(images, cams, masks, depth, CONFIG)
+    assert len(seeds) > 200
+    near = np.minimum(footprint_distance(seeds.points, A_CENTER), footprint_distance(seeds.points, B_CENTER))
+    assert np.mean(near < 0.3) > 0.9
+    assert np.mean((seeds.points[:, 2] > -0.2) & (seeds.points[:, 2] < 0.8)) > 0.9
+
+
+def test_official_rule_deletes_the_ground_behind_an_added_object_ours_keeps_it(scene):
+    ref, ng = scene["ref"], scene["n_ground"]
+    ero = [erode_mask(m, 5) for m in scene["masks"]]
+    ours = select_removed(ref, scene["A"], scene["cams"], ero, CONFIG, scene["masks"])
+    paper = select_removed(ref, scene["A"], scene["cams"], scene["masks"], UpdateConfig.preset("paper"))
+    behind = torch.nonzero(scene["behind_a"]).squeeze(1)
+    outside = torch.from_numpy(footprint_distance(ref.means[behind].numpy(), A_CENTER) > 0.05)
+    assert len(behind) > 100 and outside.sum() > 50
+    assert ours[behind[outside]].float().mean() < 0.02 and ours[behind].float().mean() < 0.1
+    assert paper[behind[outside]].float().mean() > 0.3
+    assert paper[ng:].float().mean() > 0.9     # B goes (ours needs the new surface there: the full update)
+
+
+def test_added_object_gets_new_gaussians_and_the_ground_behind_it_stays(scene, updated):
+    res = updated.gaussians
+    added = torch.from_numpy(np.isin(res.ids.numpy(), updated.added_ids))
+    in_a = footprint_distance(res.means[added].numpy(), A_CENTER) < 0.1
+    assert in_a.sum() > 200
+    ground = scene["ref"].select(slice(0, scene["n_ground"]))
+    behind = ground.ids[scene["behind_a"]].numpy()
+    outside = footprint_distance(ground.means[scene["behind_a"]].numpy(), A_CENTER) > 0.05
+    assert np.isin(behind[outside], updated.removed_ids).mean() < 0.02
+    # the updated scene shows A where the frames do
+    for (image, cam), mask in zip(scene["frames"][:3], scene["masks"]):
+        out = rasterize(res, cam, backend="numba").color.clamp(0, 1).numpy()
+        ref_out = rasterize(scene["ref"], cam, backend="numba").color.clamp(0, 1).numpy()
+        assert psnr(out[mask], image[mask]) > psnr(ref_out[mask], image[mask]) + 3.0
+
+
+def test_removed_object_goes_and_nothing_else(scene, updated):
+    ng = scene["n_ground"]
+    b_ids = np.arange(ng, ng + scene["n_b"])
+    assert np.isin(b_ids, updated.removed_ids).mean() > 0.85
+    gone_ground = scene["ref"].means[np.setdiff1d(updated.removed_ids, b_ids)].numpy()
+    near = np.minimum(footprint_distance(gone_ground, A_CENTER), footprint_distance(gone_ground, B_CENTER))
+    assert (near < 0.25).all() and len(gone_ground) < 0.03 * ng
+
+
+def test_unchanged_gaussians_keep_their_geometry_bit_for_bit(scene, updated):
+    ref, res = scene["ref"], updated.gaussians
+    ids, ri, oi = np.intersect1d(ref.ids.numpy(), res.ids.numpy(), return_indices=True)
+    frozen = ~np.isin(ids, updated.reshaped_ids)
+    assert frozen.sum() > 200
+    for name in GEOMETRY:
+        assert torch.equal(getattr(ref, name)[ri[frozen]], getattr(res, name)[oi[frozen]]), name
+    # Gaussians whose centre projects into no view's (widely) dilated mask touch no changed pixel
+    touched = np.zeros(len(ids), bool)
+    for (_, cam), mask in zip(scene["frames"], scene["masks"]):
+        wide = dilate_mask(mask, 7 + 6)
+        uv, z = cam.project(ref.means[ri].numpy())
+        c, r = np.floor(uv).astype(int).T
+        inside = (z > 0) & (c >= 0) & (c < cam.width) & (r >= 0) & (r < cam.height)
+        touched[inside] |= wide[r[inside], c[inside]]
+    assert (~touched).sum() > 200 and frozen[~touched].all()
+    assert len(updated.adapted_ids) > 100          # their colours followed the dimmer light
+    assert np.isin(updated.adapted_ids, ids[frozen]).all()
+
+
+def test_new_ids_never_collide(scene, updated):
+    ids = updated.gaussians.ids.numpy()
+    assert len(np.unique(ids)) == len(ids)
+    assert len(updated.added_ids) and updated.added_ids.min() >= 50_000
+    assert updated.next_id > ids.max()
+    again = update_scene(updated.gaussians, scene["frames"][:2], [np.zeros((90, 120), bool)] * 2, CONFIG,
+                         next_id=updated.next_id, progress=False)
+    assert again.next_id == updated.next_id and torch.equal(again.gaussians.means, updated.gaussians.means)
+
+
+def test_update_is_deterministic_for_a_seed(scene, updated):
+    again = update_scene(scene["ref"], scene["frames"], scene["masks"], CONFIG, next_id=50_000, progress=False)
+    for name in GEOMETRY + ("sh", "ids"):
+        assert torch.equal(getattr(again.gaussians, name), getattr(updated.gaussians, name)), name
