@@ -205,3 +205,15 @@ def test_update_is_deterministic_for_a_seed(scene, updated):
     again = update_scene(scene["ref"], scene["frames"], scene["masks"], CONFIG, next_id=50_000, progress=False)
     for name in GEOMETRY + ("sh", "ids"):
         assert torch.equal(getattr(again.gaussians, name), getattr(updated.gaussians, name)), name
+
+
+def test_benchmark_mean_has_the_documented_shape():
+    from oscd_core.eval.update import METRICS, mean_update_scores
+
+    row = {k: 1.0 for k in METRICS}
+    scenes = {"a": {m: dict(row) for m in ("reference", "scratch", "paper", "ours")} | {"fading_db": {"ours": 0.0}},
+              "b": {m: dict(row, psnr=3.0, lpips=None) for m in ("reference", "scratch", "paper", "ours")}
+              | {"fading_db": {"ours": 0.2}}}
+    mean = mean_update_scores(scenes)
+    assert set(mean) == {"reference", "scratch", "paper", "ours", "fading_db"}
+    assert mean["ours"]["psnr"] == 2.0 and mean["ours"]["lpips"] == 1.0 and mean["fading_db"]["ours"] == 0.1

@@ -1,0 +1,1 @@
+"""Evaluation protocols: functions that return plain dicts (benchmarks call them, CLI modules print them)."""

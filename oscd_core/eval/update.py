@@ -1,0 +1,183 @@
+"""Benchmark protocol of the change-guided scene update (METHOD.md §5.6; issue 11).
+
+Per PASLCD-layout scene with a trained reference: every 5th inference frame is held
+out (used by no method), then on the same data side by side: (a) the reference as is,
+(b) 3DGS from scratch on the inference training frames (same training preset, its full
+schedule, initialised from the inference model's points), (c) the paper-faithful update
+(`paper` preset), (d) this project's update (`cpu`/`gpu` preset). Per method: PSNR /
+SSIM / LPIPS (VGG) on the held-out frames, PSNR inside and outside the GT change
+masks, Gaussians, seconds. Fading: PSNR at reference views against the reference
+images, over the pixels that no Gaussian seen by an inference frame renders, relative
+to the reference itself (positive = the method lost that much there).
+
+Masks fed to the updates are the GT masks by default (`masks=None`): the benchmark
+measures the update, not detection; pass {frame stem: H×W bool} for detected masks.
+Poses are the inference model's (GT for the synthetic scenes).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+import torch
+
+from ..camera import Camera
+from ..change.scene import SceneLayout, list_images, load_gt_masks, read_model
+from ..features import load_image
+from ..gaussians import Gaussians
+from ..metrics import psnr, ssim
+from ..recon.train import TrainConfig, resize_view, train_reference
+from ..render import blend_weights, rasterize
+from ..update import UpdateConfig, update_scene
+from ..update.masks import resize_mask
+
+log = logging.getLogger(__name__)
+
+METHODS = ("reference", "scratch", "paper", "ours")
+METRICS = ("psnr", "ssim", "lpips", "psnr_changed", "psnr_unchanged", "gaussians", "seconds")
+_LPIPS_WARNED = False
+
+
+def _lpips(a: np.ndarray, b: np.ndarray) -> float | None:
+    global _LPIPS_WARNED
+    try:
+        from ..lpips import lpips
+    except ImportError:
+        if not _LPIPS_WARNED:
+            log.warning("oscd_core.lpips is not available: LPIPS is reported as None")
+            _LPIPS_WARNED = True
+        return None
+    return float(lpips(a, b, net="vgg"))
+
+
+def _masked_psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float | None:
+    return psnr(a[mask], b[mask]) if mask.any() else None
+
+
+def _mean(values) -> float | None:
+    v = [x for x in values if x is not None and np.isfinite(x)]
+    return float(np.mean(v)) if v else None
+
+
+def _render(g: Gaussians, cam: Camera, backend: str) -> np.ndarray:
+    with torch.no_grad():
+        return rasterize(g, cam, backend=backend).color.clamp(0, 1).numpy()
+
+
+def image_scores(g: Gaussians, views: list[tuple[np.ndarray, Camera, np.ndarray]], backend: str,
+                 with_lpips: bool = True) -> dict:
+    """Mean PSNR / SSIM / LPIPS and PSNR inside / outside the masks over (image, camera, GT mask) views."""
+    rows = []
+    for image, cam, mask in views:
+        out = _render(g, cam, backend)
+        rows.append({"psnr": psnr(out, image), "ssim": ssim(out, image),
+                     "lpips": _lpips(out, image) if with_lpips else None,
+                     "psnr_changed": _masked_psnr(out, image, mask),
+                     "psnr_unchanged": _masked_psnr(out, image, ~mask)})
+    return {k: _mean(r[k] for r in rows) for k in ("psnr", "ssim", "lpips", "psnr_changed", "psnr_unchanged")}
+
+
+def unseen_pixels(reference: Gaussians, inference_cams: list[Camera], reference_cams: list[Camera],
+                  min_weight: float = 1.0 / 255, max_seen: float = 0.05) -> list[np.ndarray]:
+    """Per reference view, the pixels (H×W bool) rendered (alpha > 0.5) almost only by
+    Gaussians that no inference camera sees (their accumulated weight < `max_seen`)."""
+    seen = torch.zeros(len(reference), dtype=torch.bool)
+    for cam in inference_cams:
+        seen[blend_weights(reference, cam, min_weight=min_weight).gaussian] = True
+    out = []
+    with torch.no_grad():
+        for cam in reference_cams:
+            r = rasterize(reference, cam, override_color=seen.float()[:, None], backend="numba")
+            out.append(((r.alpha > 0.5) & (r.color[..., 0] < max_seen)).numpy())
+    return out
+
+
+def _pooled_psnr(g: Gaussians, views, masks, backend: str) -> float | None:
+    a, b = [], []
+    for (image, cam), m in zip(views, masks):
+        if m.any():
+            a.append(_render(g, cam, backend)[m])
+            b.append(image[m])
+    return psnr(np.concatenate(a), np.concatenate(b)) if a else None
+
+
+def _load_views(folder: Path, cameras: dict[str, Camera], max_side: int):
+    names = [p for p in list_images(folder) if p.name in cameras]
+    views = []
+    for p in names:
+        img, cam = resize_view(load_image(p), cameras[p.name], max_side)
+        views.append((p.stem, img.numpy(), cam))
+    return views
+
+
+def benchmark_update_scene(scene: str | Path, reference: Gaussians, train_preset: str | TrainConfig = "cpu",
+                           update_presets: Mapping[str, str | UpdateConfig] | None = None,
+                           masks: Mapping[str, np.ndarray] | None = None, holdout_every: int = 5,
+                           with_lpips: bool = True, progress: bool = False) -> dict:
+    """(a)–(d) of the protocol on one scene; returns {method: {metric: value}, "fading_db":
+    {method: dB}, "n_train", "n_heldout", "n_fading_pixels", "update": {method: info}}."""
+    layout = SceneLayout.from_dir(scene)
+    tcfg = TrainConfig.preset(train_preset) if isinstance(train_preset, str) else train_preset
+    tcfg = tcfg.model_copy(update={"holdout_every": 0})
+    presets = dict(update_presets or {"paper": "paper", "ours": "cpu"})
+    inf_model = read_model(layout.inference_model)
+    ref_model = read_model(layout.reference_model)
+    inf = _load_views(layout.inference_images, inf_model.cameras, tcfg.max_side)
+    gt = load_gt_masks(layout.gt_masks) if layout.gt_masks is not None else {}
+    feed = dict(gt) if masks is None else dict(masks)
+    held = [i for i in range(len(inf)) if holdout_every > 0 and i % holdout_every == 0]
+    train = [i for i in range(len(inf)) if i not in held]
+    gt_of = lambda i: resize_mask(gt.get(inf[i][0], np.zeros((1, 1), bool)), inf[i][2].width, inf[i][2].height)  # noqa: E731
+    eval_views = [(inf[i][1], inf[i][2], gt_of(i)) for i in held]
+    frames = [(inf[i][1], inf[i][2]) for i in train]
+    frame_masks = [feed.get(inf[i][0]) for i in train]
+    ref_views = _load_views(layout.reference_images, ref_model.cameras, tcfg.max_side)
+    ref_cams = [c for _, _, c in ref_views]
+    backend = tcfg.backend if tcfg.backend != "torch" else "numba"
+
+    scenes: dict[str, Gaussians] = {"reference": reference}
+    seconds = {"reference": 0.0}
+    info = {}
+    t0 = time.perf_counter()
+    res = train_reference([f for f, _ in frames], [c for _, c in frames], inf_model.points, inf_model.colors, tcfg,
+                          progress=progress)
+    scenes["scratch"], seconds["scratch"] = res.gaussians, time.perf_counter() - t0
+    for method, preset in presets.items():
+        cfg = UpdateConfig.preset(preset) if isinstance(preset, str) else preset
+        cfg = cfg.model_copy(update={"max_side": tcfg.max_side})
+        r = update_scene(reference, frames, frame_masks, cfg, reference_cameras=ref_cams, progress=progress)
+        scenes[method], seconds[method] = r.gaussians, r.seconds["total"]
+        info[method] = {**r.info, "seconds": r.seconds, "removed": len(r.removed_ids), "added": len(r.added_ids),
+                        "adapted": len(r.adapted_ids), "reshaped": len(r.reshaped_ids)}
+
+    out: dict = {}
+    for method, g in scenes.items():
+        out[method] = {**image_scores(g, eval_views, backend, with_lpips), "gaussians": len(g),
+                       "seconds": round(seconds[method], 2)}
+    unseen = unseen_pixels(reference, [c for _, c in frames], ref_cams)
+    rv = [(im, cam) for _, im, cam in ref_views]
+    base = _pooled_psnr(reference, rv, unseen, backend)
+    out["fading_db"] = {m: (None if base is None else round(base - _pooled_psnr(scenes[m], rv, unseen, backend), 3))
+                        for m in scenes if m != "reference"}
+    out.update({"n_train": len(train), "n_heldout": len(held), "n_fading_pixels": int(sum(m.sum() for m in unseen)),
+                "masks": "gt" if masks is None else "given", "update": info})
+    return out
+
+
+def mean_update_scores(scenes: Mapping[str, dict]) -> dict:
+    """{method: {metric: mean over scenes}, "fading_db": {method: mean}} of per-scene results."""
+    methods = [m for m in METHODS if any(m in s for s in scenes.values())]
+    mean = {m: {k: _mean(s[m].get(k) for s in scenes.values() if m in s) for k in METRICS} for m in methods}
+    fading_methods = {k for s in scenes.values() for k in s.get("fading_db", {})}
+    mean["fading_db"] = {m: _mean(s.get("fading_db", {}).get(m) for s in scenes.values()) for m in sorted(fading_methods)}
+    return mean
+
+
+def benchmark_update(scenes: Mapping[str, tuple[str | Path, Gaussians]], **kwargs) -> dict:
+    """The protocol over several scenes {name: (scene dir, reference)}: {"scenes", "mean"}."""
+    per = {name: benchmark_update_scene(path, ref, **kwargs) for name, (path, ref) in scenes.items()}
+    return {"scenes": per, "mean": mean_update_scores(per)}
