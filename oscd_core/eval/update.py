@@ -17,6 +17,8 @@ Poses are the inference model's (GT for the synthetic scenes).
 
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import time
 from pathlib import Path
@@ -114,12 +116,33 @@ def _load_views(folder: Path, cameras: dict[str, Camera], max_side: int):
     return views
 
 
+def _scratch(frames, model, tcfg: TrainConfig, cache_dir, progress: bool) -> tuple[Gaussians, float]:
+    """Method (b): 3DGS from scratch on the training frames (cached by the preset's hash)."""
+    key = "scratch_" + hashlib.sha256((tcfg.model_dump_json() + str(len(frames))).encode()).hexdigest()[:12]
+    ply = json_path = None
+    if cache_dir is not None:
+        ply, json_path = Path(cache_dir) / f"{key}.ply", Path(cache_dir) / f"{key}.json"
+        if ply.is_file() and json_path.is_file():
+            return Gaussians.load_ply(ply), float(json.loads(json_path.read_text())["seconds"])
+    t0 = time.perf_counter()
+    res = train_reference([f for f, _ in frames], [c for _, c in frames], model.points, model.colors, tcfg,
+                          progress=progress)
+    seconds = time.perf_counter() - t0
+    if ply is not None:
+        res.gaussians.save_ply(ply)
+        json_path.write_text(json.dumps({"seconds": seconds, "iterations": res.iterations}))
+    return res.gaussians, seconds
+
+
 def benchmark_update_scene(scene: str | Path, reference: Gaussians, train_preset: str | TrainConfig = "cpu",
                            update_presets: Mapping[str, str | UpdateConfig] | None = None,
                            masks: Mapping[str, np.ndarray] | None = None, holdout_every: int = 5,
-                           with_lpips: bool = True, progress: bool = False) -> dict:
+                           with_lpips: bool = True, cache_dir: str | Path | None = None,
+                           progress: bool = False) -> dict:
     """(a)–(d) of the protocol on one scene; returns {method: {metric: value}, "fading_db":
-    {method: dB}, "n_train", "n_heldout", "n_fading_pixels", "update": {method: info}}."""
+    {method: dB}, "n_train", "n_heldout", "n_fading_pixels", "update": {method: info}}.
+    cache_dir: keeps method (b)'s Gaussians and seconds there (`scratch.ply`, `scratch.json`)
+    so a re-run trains from scratch only once per scene and training preset."""
     layout = SceneLayout.from_dir(scene)
     tcfg = TrainConfig.preset(train_preset) if isinstance(train_preset, str) else train_preset
     tcfg = tcfg.model_copy(update={"holdout_every": 0})
@@ -142,10 +165,7 @@ def benchmark_update_scene(scene: str | Path, reference: Gaussians, train_preset
     scenes: dict[str, Gaussians] = {"reference": reference}
     seconds = {"reference": 0.0}
     info = {}
-    t0 = time.perf_counter()
-    res = train_reference([f for f, _ in frames], [c for _, c in frames], inf_model.points, inf_model.colors, tcfg,
-                          progress=progress)
-    scenes["scratch"], seconds["scratch"] = res.gaussians, time.perf_counter() - t0
+    scenes["scratch"], seconds["scratch"] = _scratch(frames, inf_model, tcfg, cache_dir, progress)
     for method, preset in presets.items():
         cfg = UpdateConfig.preset(preset) if isinstance(preset, str) else preset
         cfg = cfg.model_copy(update={"max_side": tcfg.max_side})

@@ -71,8 +71,10 @@ class UpdateConfig(BaseModel):
     adapt_color: bool = Field(True, description="Gaussians outside the change may adapt their colour (SH)")
     reset_all_opacity: bool = Field(False, description="official code: reset every Gaussian's opacity")
     opacity_reset_at: int = Field(0, description="global step of the one opacity reset (0: none)")
-    exposure_model: bool = Field(True, description="per-image colour gain + bias absorbs per-view exposure flicker")
-    lr_exposure: float = 1e-3
+    exposure_model: bool = Field(True, description="a round colour gain + bias (baked into the seen Gaussians at "
+                                                   "the end) and a per-image one (exposure flicker, dropped)")
+    lr_exposure: float = Field(1e-3, description="learning rate of the per-image gain + bias")
+    lr_round_lighting: float = Field(1e-2, description="learning rate of the round's (and replay's) gain + bias")
     replay_every: int = Field(4, description="every k-th global step also replays a reference view (0: no replay)")
     replay_weight: float = Field(0.5, description="weight of the replay loss")
     replay_active_alpha: float = Field(0.05, description="replay ignores pixels where changed-region Gaussians exceed this alpha")

@@ -44,6 +44,21 @@ def changed_region(gaussians: Gaussians, cameras: Sequence[Camera], masks: Seque
     return hit
 
 
+def bake_lighting(g: Gaussians, rows: torch.Tensor, gain: torch.Tensor, bias: torch.Tensor) -> Gaussians:
+    """Apply the round's colour affine c' = gain ⊙ c + bias to the SH of `rows` (exact
+    for SH colours before the clamp at 0): DC becomes (gain(C0·f + ½) + bias − ½)/C0,
+    higher bands are scaled by the gain."""
+    from dataclasses import replace
+
+    from ..gaussians import C0
+
+    sh = g.sh.clone()
+    r = rows.bool()
+    sh[r, 0] = (gain * (C0 * sh[r, 0] + 0.5) + bias - 0.5) / C0
+    sh[r, 1:] = sh[r, 1:] * gain
+    return replace(g, sh=sh)
+
+
 class ColorAffine(torch.nn.Module):
     """Per-image colour gain and bias, c' = g ⊙ c + b (identity at the start)."""
 
@@ -102,10 +117,13 @@ def optimise_merged(merged: Gaussians, active: torch.Tensor, targets: Sequence[t
         active = torch.ones(len(merged), dtype=torch.bool)
     frozen = Trainer.GEOMETRY + (() if config.adapt_color else ("sh_dc", "sh_rest"))
     tr = Trainer(merged, tcfg, extent, active=active, frozen_params=frozen, next_id=next_id)
-    expo = ColorAffine(len(targets))
-    replay_affine = ColorAffine(1)
-    extra = list(replay_affine.parameters()) + (list(expo.parameters()) if config.exposure_model else [])
-    opt_extra = torch.optim.Adam(extra, lr=config.lr_exposure)
+    expo, lighting, replay_affine = ColorAffine(len(targets)), ColorAffine(1), ColorAffine(1)
+    groups = [{"params": list(replay_affine.parameters()), "lr": config.lr_round_lighting}]
+    if config.exposure_model:
+        groups += [{"params": list(expo.parameters()), "lr": config.lr_exposure},
+                   {"params": list(lighting.parameters()), "lr": config.lr_round_lighting}]
+    opt_extra = torch.optim.Adam(groups)
+    seen: list[torch.Tensor] = []
     rng = np.random.default_rng(config.seed + 1)
     bg = torch.zeros(3)
     order: list[int] = []
@@ -117,7 +135,7 @@ def optimise_merged(merged: Gaussians, active: torch.Tensor, targets: Sequence[t
         i = order.pop()
         cam = cameras[i]
         out = rasterize(tr.gaussians(), cam, backend=config.backend, background=bg)
-        color = expo(out.color, i) if config.exposure_model else out.color
+        color = lighting(expo(out.color, i), 0) if config.exposure_model else out.color
         loss = photometric_loss(color, targets[i], config.lambda_dssim)
         tr.opt.zero_grad(set_to_none=True)
         opt_extra.zero_grad(set_to_none=True)
@@ -125,6 +143,7 @@ def optimise_merged(merged: Gaussians, active: torch.Tensor, targets: Sequence[t
         with torch.no_grad():
             if step <= tcfg.densify_until:
                 tr.add_stats(out, cam.width, cam.height)
+            seen.append(torch.unique(tr.ids[out.visible]))   # by id: densification reorders rows
         if replay and config.replay_every > 0 and step % config.replay_every == 0:
             rv = replay[(step // config.replay_every) % len(replay)]
             rout = rasterize(tr.gaussians(), rv.camera, backend=config.backend, background=bg)
@@ -146,6 +165,9 @@ def optimise_merged(merged: Gaussians, active: torch.Tensor, targets: Sequence[t
         if step % 25 == 0:
             bar.set_postfix(loss=f"{loss.item():.4f}", n=len(tr))
     g = tr.gaussians().detach()
+    if config.exposure_model:
+        rows = torch.isin(g.ids, torch.cat(seen)) if seen else torch.zeros(len(g), dtype=torch.bool)
+        g = bake_lighting(g, rows, lighting.gain.detach()[0], lighting.bias.detach()[0])
     log.info("update: global optimisation, %d → %d Gaussians (%d in the changed region) in %d steps",
              len(merged), len(g), int(tr.active.sum()), tcfg.iterations)
     return g, tr.next_id, tr.active.clone()
