@@ -9,7 +9,7 @@ import torch
 from oscd_core.camera import Camera
 from oscd_core.errors import InputError
 from oscd_core.gaussians import Gaussians
-from oscd_core.recon.train import TrainConfig, _Trainer, train_reference
+from oscd_core.recon.train import TrainConfig, Trainer, train_reference
 from oscd_core.render import rasterize
 
 
@@ -57,7 +57,7 @@ def test_training_keeps_stable_unique_ids(trained):
 def test_densification_clones_and_splits_with_adam_state():
     g = known_scene(50)
     cfg = TrainConfig.preset("test")
-    tr = _Trainer(g, cfg, extent=1.0)
+    tr = Trainer(g, cfg, extent=1.0)
     cam = ring_cameras(1)[0]
     out = rasterize(tr.gaussians(), cam)
     out.color.sum().backward()

@@ -5,7 +5,10 @@ Loss 0.8·L1 + 0.2·(1 − SSIM); Adam with the paper's per-parameter learning r
 control (clone small / split large Gaussians whose mean view-space gradient exceeds a
 threshold, prune transparent and oversized ones), periodic opacity reset, SH degree
 raised step by step. Presets: `cpu` (small images and schedule for a 2-core machine),
-`paper` (the 30k-iteration schedule). One entry: `train_reference`.
+`paper` (the 30k-iteration schedule). One entry: `train_reference`; `Trainer` is the
+reusable optimiser state, which can also train a subset of a set (the scene update,
+METHOD.md §5): rows outside `active` are frozen (gradients and Adam moments zeroed for
+the parameters named frozen) and density control and opacity resets never touch them.
 """
 
 from __future__ import annotations
@@ -100,7 +103,8 @@ class TrainResult:
     heldout_views: list[int]
 
 
-def _resize(image: np.ndarray, camera: Camera, max_side: int) -> tuple[torch.Tensor, Camera]:
+def resize_view(image: np.ndarray, camera: Camera, max_side: int) -> tuple[torch.Tensor, Camera]:
+    """The image (as a float32 tensor) and its camera, downscaled to at most `max_side`."""
     import cv2
 
     h, w = image.shape[:2]
@@ -114,15 +118,26 @@ def _resize(image: np.ndarray, camera: Camera, max_side: int) -> tuple[torch.Ten
     return torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32)), camera
 
 
-class _Trainer:
-    """Parameters + Adam state + density-control statistics of one training run."""
+class Trainer:
+    """Parameters + Adam state + density-control statistics of one training run.
+
+    `active` (N bool, default all): rows that density control, pruning and opacity
+    resets may touch; new rows (clones, splits) are active. Inactive rows are frozen
+    in the parameters `frozen_params` (default all): `mask_frozen()` zeroes their
+    gradients and Adam moments, so an Adam step leaves them bit for bit unchanged.
+    `next_id`: the first id densification may hand out (default: the set's max + 1)."""
 
     NAMES = ("means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest")
+    GEOMETRY = ("means", "log_scales", "quats", "opacity_logits")
 
-    def __init__(self, g: Gaussians, cfg: TrainConfig, extent: float):
+    def __init__(self, g: Gaussians, cfg: TrainConfig, extent: float, active: torch.Tensor | None = None,
+                 frozen_params: Sequence[str] = NAMES, next_id: int | None = None):
         self.cfg, self.extent = cfg, extent
         self.ids = g.ids.clone()
-        self.next_id = g.next_id()
+        self.next_id = max(g.next_id(), 0 if next_id is None else int(next_id))
+        self.active = (torch.ones(len(g), dtype=torch.bool, device=g.means.device) if active is None
+                       else active.clone().bool().to(g.means.device))
+        self.frozen_params = tuple(frozen_params)
         self.p = {
             "means": g.means, "log_scales": g.log_scales, "quats": g.quats,
             "opacity_logits": g.opacity_logits, "sh_dc": g.sh[:, :1], "sh_rest": g.sh[:, 1:],
@@ -141,6 +156,24 @@ class _Trainer:
 
     def __len__(self) -> int:
         return self.p["means"].shape[0]
+
+    @torch.no_grad()
+    def mask_frozen(self) -> None:
+        """Zero the gradients and Adam moments of the frozen rows (call between backward
+        and `opt.step()`): with both zero, Adam's update of those rows is exactly 0."""
+        frozen = ~self.active
+        if not frozen.any():
+            return
+        for group in self.opt.param_groups:
+            if group["name"] not in self.frozen_params:
+                continue
+            param = group["params"][0]
+            if param.grad is not None:
+                param.grad[frozen] = 0.0
+            st = self.opt.state.get(param)
+            if st:
+                st["exp_avg"][frozen] = 0.0
+                st["exp_avg_sq"][frozen] = 0.0
 
     def _reset_stats(self) -> None:
         n, dev = len(self), self.p["means"].device
@@ -190,9 +223,11 @@ class _Trainer:
             group["params"][0] = param
             self.p[name] = param
         ids = self.ids if keep is None else self.ids[keep]
+        active = self.active if keep is None else self.active[keep]
         if new_ids is not None:
             ids = torch.cat([ids, new_ids])
-        self.ids = ids
+            active = torch.cat([active, active.new_ones(len(new_ids))])
+        self.ids, self.active = ids, active
 
     def _new_ids(self, n: int) -> torch.Tensor:
         ids = torch.arange(self.next_id, self.next_id + n, dtype=torch.int64, device=self.ids.device)
@@ -203,7 +238,7 @@ class _Trainer:
     def densify_and_prune(self, prune_big: bool) -> None:
         c = self.cfg
         avg = self.grad_accum / self.denom.clamp_min(1)
-        big_grad = avg >= c.densify_grad_threshold
+        big_grad = (avg >= c.densify_grad_threshold) & self.active
         scales = self.p["log_scales"].detach().exp()
         max_scale = scales.max(1).values
         small = max_scale <= c.percent_dense * self.extent
@@ -239,11 +274,12 @@ class _Trainer:
         keep = torch.ones(len(self), dtype=torch.bool, device=self.ids.device)
         keep[:n][split] = False
         opac = torch.sigmoid(self.p["opacity_logits"].detach())
-        keep &= opac >= c.prune_opacity
+        prunable = self.active.clone()
+        keep &= (opac >= c.prune_opacity) | ~prunable
         if prune_big:
             radii = torch.cat([self.max_radii, self.max_radii.new_zeros(len(self) - n)])
             world = self.p["log_scales"].detach().exp().max(1).values
-            keep &= ~((radii > c.prune_screen_radius) | (world > c.prune_world_scale * self.extent))
+            keep &= ~((radii > c.prune_screen_radius) | (world > c.prune_world_scale * self.extent)) | ~prunable
         if len(self) and not keep.all():
             if keep.sum() == 0:
                 keep[opac.argmax()] = True
@@ -252,14 +288,17 @@ class _Trainer:
 
     @torch.no_grad()
     def reset_opacity(self) -> None:
+        """Clamp the opacity of the active rows to 0.01 (3DGS's periodic reset)."""
         o = self.p["opacity_logits"]
-        o.copy_(torch.minimum(o, torch.logit(torch.tensor(0.01))))
+        a = self.active
+        o[a] = torch.minimum(o[a], torch.logit(torch.tensor(0.01)))
         for group in self.opt.param_groups:
             if group["name"] == "opacity_logits":
                 st = self.opt.state.get(group["params"][0])
                 if st:
-                    st["exp_avg"].zero_()
-                    st["exp_avg_sq"].zero_()
+                    st["exp_avg"][a] = 0.0
+                    st["exp_avg_sq"][a] = 0.0
+
 
 
 def training_device(cfg: TrainConfig) -> torch.device:
@@ -296,7 +335,7 @@ def train_reference(images: Sequence[np.ndarray], cameras: Sequence[Camera], poi
         raise ReconstructionError("no sparse points to initialise the Gaussians from")
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    data = [_resize(np.asarray(img, dtype=np.float32), cam, cfg.max_side) for img, cam in zip(images, cameras)]
+    data = [resize_view(np.asarray(img, dtype=np.float32), cam, cfg.max_side) for img, cam in zip(images, cameras)]
     train_idx, held_idx = split_views(len(data), cfg.holdout_every)
     extent = scene_extent([c for _, c in data])
     if init is None:
@@ -305,7 +344,7 @@ def train_reference(images: Sequence[np.ndarray], cameras: Sequence[Camera], poi
     else:
         g = init.detach().with_degree(cfg.sh_degree)
     data = [(img.to(device), cam) for img, cam in data]
-    tr = _Trainer(g.to(device), cfg, extent)
+    tr = Trainer(g.to(device), cfg, extent)
     bg = torch.tensor(cfg.background, dtype=torch.float32, device=device)
     t0 = time.perf_counter()
     order: list[int] = []
