@@ -300,7 +300,6 @@ class Trainer:
                     st["exp_avg_sq"][a] = 0.0
 
 
-
 def training_device(cfg: TrainConfig) -> torch.device:
     """The device of `cfg`, checked against its backend before any CUDA call: InputError
     when CUDA is asked for and absent, or the backend cannot run on the device."""
