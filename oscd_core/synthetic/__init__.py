@@ -2,12 +2,14 @@
 and the demo's embedded site (issue 3; the PASLCD-like setting of METHOD.md §0).
 
 Entry points: `generate_site(preset, seed, out, rounds)`, `dev_suite()`, the presets in
-`PRESETS` (`tiny_*`, `bench_*`, aliases `tiny`, `bench`). See design.md.
+`PRESETS` (`tiny_*`, `bench_*`, aliases `tiny`, `bench`); `inject_site(real_dir, seed, out)`
+injects the same solids into a real capture (issue 12). See design.md.
 """
 
 from .generate import (DEV_SUITE, GENERATOR_VERSION, cache_root, cached_site, dev_suite, generate_site,
                        load_manifest, round_dirs, write_preview)
+from .inject import InjectConfig, inject_site
 from .presets import PRESETS, SynthConfig, get_preset, preset_names
 
 __all__ = ["DEV_SUITE", "GENERATOR_VERSION", "PRESETS", "SynthConfig", "cache_root", "cached_site", "dev_suite",
-           "generate_site", "get_preset", "load_manifest", "preset_names", "round_dirs", "write_preview"]
+           "generate_site", "get_preset", "InjectConfig", "inject_site", "load_manifest", "preset_names", "round_dirs", "write_preview"]
