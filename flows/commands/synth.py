@@ -38,7 +38,7 @@ def synth(
     sfm: bool = typer.Option(False, "--sfm", help="--inject: run SfM when REAL_DIR has no COLMAP model"),
     cache: Optional[Path] = typer.Option(None, "--cache", help="--inject: cache of undistorted images and depth "
                                          "(default $OSCD_CACHE/inject)"),
-    depth_iters: int = typer.Option(400, "--depth-iters", help="--inject: iterations of the quick depth 3DGS"),
+    depth_iters: int = typer.Option(300, "--depth-iters", help="--inject: iterations of the quick depth 3DGS"),
 ) -> None:
     """Generate a synthetic site: reference + inference captures, GT poses, depth, change masks."""
     from oscd_core.errors import InputError

@@ -58,8 +58,8 @@ class InjectConfig(BaseModel):
     n_changes: int = Field(3, description="relevant changes, cycling added, removed, repainted; 0 = no-change site")
     jitter: float = Field(0.0, description="global photometric jitter of the inference images: exposure ±j, "
                                            "white balance ±j/2, gamma ±j/2")
-    depth_iterations: int = Field(400, description="iterations of the quick depth 3DGS")
-    depth_train_side: int = Field(200, description="longer image side the depth 3DGS trains at")
+    depth_iterations: int = Field(300, description="iterations of the quick depth 3DGS")
+    depth_train_side: int = Field(160, description="longer image side the depth 3DGS trains at")
     min_views: int = Field(3, description="inference views that must see a change")
     min_pixels: int = Field(150, description="pixels (at the working size) a view must see of a change")
     min_reference_views: int = Field(2, description="reference views that must see a removed object")

@@ -27,6 +27,7 @@ from ..features import load_image
 log = logging.getLogger(__name__)
 
 CAPTURE_VERSION = "1"
+DEPTH_VERSION = "2"
 MODEL_DIRS = ("colmap_ground_truth", "sparse/0", "sparse", "colmap", "model")
 MIN_IMAGES = 4
 
@@ -220,7 +221,7 @@ def depth_train_config(iterations: int, side: int):
                               densify_every=50, max_gaussians=30_000)
 
 
-def scene_depths(capture: Capture, cache: str | Path | None = None, iterations: int = 400, train_side: int = 200
+def scene_depths(capture: Capture, cache: str | Path | None = None, iterations: int = 300, train_side: int = 160
                  ) -> tuple[dict[str, np.ndarray], dict]:
     """z-depth (float32, scene units) of the real scene at every view of `capture`: a quick
     3DGS trained on the reference views (`iterations` at `train_side` px), rendered at each
@@ -232,7 +233,7 @@ def scene_depths(capture: Capture, cache: str | Path | None = None, iterations: 
     from ..render import rasterize
 
     cache = Path(cache) if cache is not None else cache_root()
-    tag = f"depth_v{CAPTURE_VERSION}_{iterations}_{train_side}_" + hashlib.sha256("|".join(capture.reference).encode()).hexdigest()[:8]
+    tag = f"depth_v{DEPTH_VERSION}_{iterations}_{train_side}_" + hashlib.sha256("|".join(capture.reference).encode()).hexdigest()[:8]
     folder = cache / capture.key / tag
     info_path = folder / "info.json"
     if info_path.is_file():
@@ -253,10 +254,16 @@ def scene_depths(capture: Capture, cache: str | Path | None = None, iterations: 
     depths, stats = {}, {}
     with torch.no_grad():
         for n in capture.names:
+            # rendered at the training resolution (rendered larger, the small splats leave
+            # gaps of low opacity), then upsampled to the working size
             cam = capture.cameras[n]
-            out = rasterize(g, cam, backend="numba")
+            small = cam.scaled(min(1.0, train_side / max(cam.width, cam.height)))
+            out = rasterize(g, small, backend="numba")
             alpha = out.alpha.cpu().numpy()
             dep = (out.depth / out.alpha.clamp(min=1e-6)).cpu().numpy()
+            size = (cam.width, cam.height)
+            alpha = cv2.resize(alpha, size, interpolation=cv2.INTER_LINEAR)
+            dep = cv2.resize(dep, size, interpolation=cv2.INTER_NEAREST)
             depths[n], stats[n] = fuse_depth(dep, alpha, point_depth(cam, capture.points))
             np.save(folder / f"{n}.npy", depths[n])
     info = {"views": capture.names, "iterations": iterations, "train_side": train_side, "psnr_train": psnr,
