@@ -65,6 +65,7 @@ class InjectConfig(BaseModel):
     min_reference_views: int = Field(2, description="reference views that must see a removed object")
     object_size: tuple[float, float] = Field((0.08, 0.14), description="object size / scene depth at its spot")
     patch_size: tuple[float, float] = Field((0.05, 0.09), description="patch half-side / scene depth at its spot")
+    min_patch_fill: float = Field(0.6, description="share of a patch's projected rectangle its real surface must fill")
     max_plane_rms: float = Field(0.12, description="plane-fit rms / support radius a surface must stay under")
     occlusion_tol: float = Field(0.03, description="relative depth margin of the occlusion test")
     visibility_scale: float = Field(0.5, description="resolution factor of the placement visibility renders")
@@ -323,13 +324,17 @@ def _try_patch(cap: Capture, depths, cfg: InjectConfig, rng, bank: TextureBank, 
     half = (1.0, float(rng.uniform(0.6, 1.0)))
     ch = Injected({})
     visible = {}
+    solid = 0
     for v in cap.inference:
         m, xy = patch_mask(frame, half, cap.cameras[v], depths[v], thickness=0.12)
         if m.any():
             ch.patches[v] = (m, xy)
             visible[f"{v}.png"] = int(m.sum())
+            # the real surface must fill most of the projected rectangle: a patch on relief or
+            # on noisy depth would be a scatter of pixels, not a repainted surface
+            solid += m.sum() >= max(cfg.min_pixels, cfg.min_patch_fill * _rect_area(frame, half, cap.cameras[v]))
     n_views = sum(px >= cfg.min_pixels for px in visible.values())
-    if n_views < cfg.min_views:
+    if n_views < cfg.min_views or solid < cfg.min_views:
         return None
     mode = "retexture" if rng.random() < 0.5 else "recolour"
     params: dict = {"mode": mode}
@@ -354,6 +359,17 @@ def _try_patch(cap: Capture, depths, cfg: InjectConfig, rng, bank: TextureBank, 
     if mode == "retexture":
         ch.texture = bank.images[params["texture"]]
     return ch
+
+
+def _rect_area(frame: SurfaceFrame, half: tuple[float, float], cam: Camera) -> int:
+    """Pixels of the image covered by the patch rectangle projected (without occlusion)."""
+    corners = np.array([[sx * half[0], sy * half[1], 0.0] for sx, sy in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+    uv, z = cam.project(frame.to_world(corners))
+    if (z <= 0).any():
+        return cam.width * cam.height
+    poly = np.zeros((cam.height, cam.width), np.uint8)
+    cv2.fillPoly(poly, [np.round(uv - 0.5).astype(np.int32)], 1)
+    return int(poly.sum())
 
 
 # ---------------------------------------------------------------------------------------
