@@ -22,8 +22,11 @@ from oscd_core.synthetic.inject_geometry import frame_from_normal, object_state,
 from oscd_core.synthetic.raycast import DeviceTextures
 from oscd_core.synthetic.scene import make_object
 
-LUND = Path(__file__).resolve().parents[1] / "../shared/data/real/lund_door"
-LUND = LUND if LUND.is_dir() else Path("/work/shared/data/real/lund_door")
+_REPO = Path(__file__).resolve().parents[1]
+# the project's shared data beside the checkout (as in test_camera), in it, or the workplace's
+LUND = next((p / "data" / "real" / "lund_door" for p in (_REPO.parent / "shared", _REPO / "shared",
+                                                         Path("/work/shared")) if (p / "data" / "real" / "lund_door").is_dir()),
+            _REPO.parent / "shared" / "data" / "real" / "lund_door")
 KEEP = [f"DSC_{i:04d}.JPG" for i in range(3, 9)]
 CFG = InjectConfig(max_side=120, n_reference=3, n_changes=3, depth_iterations=120, depth_train_side=96,
                    min_pixels=20)
