@@ -83,13 +83,13 @@ def test_split_is_interleaved():
 
 def test_layout_masks_and_manifest(site, crop):
     from oscd_core.change import SceneLayout
-    from oscd_core.change.scene import read_model
+    from oscd_core.io import read_colmap_model
 
     m = json.loads((site / "manifest.json").read_text())
     kinds = [c["kind"] for c in m["changes"]]
     assert kinds == ["added", "removed", "repainted"]
     layout = SceneLayout.from_dir(site, use_gt_poses=True)        # what `oscd detect` reads
-    ref_model, inf_model = read_model(layout.reference_model), read_model(layout.inference_model)
+    ref_model, inf_model = read_colmap_model(layout.reference_model), read_colmap_model(layout.inference_model)
     W, H = m["image_size"]
     assert max(W, H) == CFG.max_side and not ref_model.distorted
     assert sorted(ref_model.cameras) == m["reference"]["views"] and sorted(inf_model.cameras) == m["rounds"][0]["views"]

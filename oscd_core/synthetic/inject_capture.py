@@ -19,10 +19,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..camera import Camera, read_colmap_model, undistort_colmap_model
-from ..change.scene import IMAGE_SUFFIXES, list_images, read_model
+from ..camera import Camera, undistort_colmap_model
 from ..errors import InputError
-from ..features import load_image
+from ..io import is_image, list_images, read_colmap_model, read_image
 
 log = logging.getLogger(__name__)
 
@@ -67,7 +66,7 @@ def find_model(root: Path, colmap: Path | None = None) -> Path | None:
 
 def find_images(root: Path) -> Path:
     for d in (root / "images", root):
-        if d.is_dir() and any(p.suffix.lower() in IMAGE_SUFFIXES for p in d.iterdir() if p.is_file()):
+        if d.is_dir() and any(is_image(p) for p in d.iterdir()):
             return d
     raise InputError(f"{root}: no images found (expected {root}/images/*.jpg|png)")
 
@@ -132,7 +131,7 @@ def load_capture(real_dir: str | Path, max_side: int = 480, n_reference: int | N
         src_dir = Path(getattr(model, "images_dir", None) or img_dir)
         undistorted = src_dir != img_dir
     else:
-        model = read_model(model_dir, work / "model_clean")
+        model = read_colmap_model(model_dir, work / "model_clean")
         src_dir, undistorted = img_dir, False
         if model.distorted:
             und = work / "undistorted"
@@ -153,7 +152,7 @@ def load_capture(real_dir: str | Path, max_side: int = 480, n_reference: int | N
     images, cameras, source = {}, {}, {}
     for n in names:
         path = src_dir / n if (src_dir / n).is_file() else by_name[n]
-        img = load_image(path)
+        img = read_image(path)
         cam = model.cameras[n]
         h, w = img.shape[:2]
         if (w, h) != (cam.width, cam.height):
