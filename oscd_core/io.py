@@ -1,5 +1,6 @@
 """Reading the project's inputs from disk: image folders, images, GT masks, COLMAP models
-(ARCHITECTURE.md, "Data on disk"). Every stage reads through here, so there is one policy.
+(ARCHITECTURE.md, "Data on disk"), and bringing an image with its camera to a working
+size. Every stage reads through here, so there is one policy.
 
 EXIF policy: the orientation tag is NOT applied. pycolmap/COLMAP read the stored pixels
 as they are, so a photo rotated by its EXIF tag would otherwise mismatch its camera.
@@ -11,10 +12,11 @@ import logging
 import re
 from pathlib import Path
 
+import cv2
 import numpy as np
 from PIL import Image, UnidentifiedImageError
 
-from .camera import ColmapModel, read_colmap_model as _read_colmap_model
+from .camera import Camera, ColmapModel, read_colmap_model as _read_colmap_model
 from .errors import InputError
 
 log = logging.getLogger(__name__)
@@ -50,6 +52,21 @@ def read_image(path: str | Path) -> np.ndarray:
     """H×W×3 float32 RGB in [0, 1], EXIF orientation not applied; InputError for a
     missing, unreadable, corrupt or truncated file."""
     return _decode(Path(path), "RGB").astype(np.float32) / 255.0
+
+
+def fit_max_side(image: np.ndarray, camera: Camera, max_side: int) -> tuple[np.ndarray, Camera]:
+    """The image and its camera downscaled (area filter) so that the longer side is at most
+    `max_side` (0: no limit); unchanged when already small enough. The camera must describe
+    the image's size: InputError otherwise."""
+    h, w = image.shape[:2]
+    if (w, h) != (camera.width, camera.height):
+        raise InputError(f"image of {w}×{h} does not match its camera ({camera.width}×{camera.height})")
+    if max_side and max(w, h) > max_side:
+        s = max_side / max(w, h)
+        nw, nh = max(1, round(w * s)), max(1, round(h * s))
+        image = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
+        camera = camera.resized(nw, nh)
+    return image, camera
 
 
 def image_size(path: str | Path) -> tuple[int, int]:

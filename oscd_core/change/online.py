@@ -24,7 +24,7 @@ import torch
 
 from ..camera import Camera, Frame
 from ..gaussians import Gaussians
-from ..io import is_image, read_image
+from ..io import fit_max_side, is_image, read_image
 from ..pose import Localiser, PoseResult
 from ..recon.reference import ReferenceScene
 from ..render import BlendWeights, blend_weights
@@ -75,17 +75,10 @@ def _as_reference(reference) -> ReferenceScene:
 def _fit_size(image: np.ndarray, camera: Camera, max_side: int) -> tuple[np.ndarray, Camera]:
     """Downscale the frame (and its camera) so its longer side is at most max_side;
     rescale the camera when it was calibrated at another size."""
-    import cv2
-
     h, w = image.shape[:2]
     if (camera.width, camera.height) != (w, h):
         camera = camera.resized(w, h)
-    if max_side and max(w, h) > max_side:
-        s = max_side / max(w, h)
-        nw, nh = max(1, round(w * s)), max(1, round(h * s))
-        image = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
-        camera = camera.resized(nw, nh)
-    return image, camera
+    return fit_max_side(image, camera, max_side)
 
 
 class FrameLocaliser(Protocol):

@@ -27,6 +27,7 @@ from tqdm.auto import tqdm
 from ..camera import Camera, scene_extent
 from ..metrics import psnr
 from ..errors import InputError, ReconstructionError
+from ..io import fit_max_side
 from ..config import preset_values
 from ..gaussians import Gaussians, rgb_to_sh
 from ..render import rasterize
@@ -105,16 +106,7 @@ class TrainResult:
 
 def resize_view(image: np.ndarray, camera: Camera, max_side: int) -> tuple[torch.Tensor, Camera]:
     """The image (as a float32 tensor) and its camera, downscaled to at most `max_side`."""
-    import cv2
-
-    h, w = image.shape[:2]
-    if (w, h) != (camera.width, camera.height):
-        raise InputError(f"image of {w}×{h} does not match its camera ({camera.width}×{camera.height})")
-    s = min(1.0, max_side / max(w, h))
-    if s < 1.0:
-        nw, nh = max(1, round(w * s)), max(1, round(h * s))
-        image = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA)
-        camera = camera.resized(nw, nh)
+    image, camera = fit_max_side(image, camera, max_side)
     return torch.from_numpy(np.ascontiguousarray(image, dtype=np.float32)), camera
 
 

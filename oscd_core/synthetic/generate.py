@@ -20,6 +20,7 @@ import time
 from dataclasses import replace
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -147,11 +148,20 @@ def generate_site(preset: str | SynthConfig, seed: int, out: str | Path, rounds:
     out = Path(out)
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / MANIFEST).is_file())):
         raise InputError(f"{out} exists and is not an earlier synthetic site; choose an empty or new folder")
+    t0 = time.perf_counter()
+    write_site_atomically(out, lambda tmp: _generate(config, seed, tmp, rounds, device), preview)
+    log.info("synthetic site %s seed %d (%d round(s)) written to %s in %.1f s", config.name, seed, rounds, out,
+             time.perf_counter() - t0)
+    return out
+
+
+def write_site_atomically(out: Path, build: Callable[[Path], dict], preview: bool = False) -> dict:
+    """Write a site with `build(folder) -> manifest` into a temporary sibling of `out`, then
+    replace `out` with it: a failure or a kill never leaves a half-written site."""
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    t0 = time.perf_counter()
     try:
-        manifest = _generate(config, seed, tmp, rounds, device)
+        manifest = build(tmp)
         if preview:
             write_preview(tmp, manifest)
     except BaseException:
@@ -160,9 +170,7 @@ def generate_site(preset: str | SynthConfig, seed: int, out: str | Path, rounds:
     if out.exists():
         shutil.rmtree(out)
     os.replace(tmp, out)
-    log.info("synthetic site %s seed %d (%d round(s)) written to %s in %.1f s", config.name, seed, rounds, out,
-             time.perf_counter() - t0)
-    return out
+    return manifest
 
 
 def _generate(config: SynthConfig, seed: int, out: Path, rounds: int, device: str) -> dict:

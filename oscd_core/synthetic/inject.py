@@ -17,9 +17,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -29,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from ..camera import Camera, write_colmap_text
 from ..errors import InputError
-from .generate import MANIFEST, write_preview
+from .generate import MANIFEST, write_site_atomically
 from .inject_capture import Capture, load_capture, scene_depths
 from .inject_geometry import (ObjectView, SurfaceFrame, backproject_map, fit_plane, frame_from_normal,
                               local_support, object_state, patch_mask, penetration, render_object, visible_pixels)
@@ -100,18 +97,7 @@ def inject_site(real_dir: str | Path, seed: int, out: str | Path, config: Inject
         raise InputError(f"{out} exists and is not an earlier site; choose an empty or new folder")
     cap = load_capture(real_dir, cfg.max_side, cfg.n_reference, colmap, cache, sfm)
     depths, depth_info = scene_depths(cap, cache, cfg.depth_iterations, cfg.depth_train_side)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
-        manifest = _inject(cap, depths, depth_info, seed, cfg, tmp)
-        if preview:
-            write_preview(tmp, manifest)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
+    write_site_atomically(out, lambda tmp: _inject(cap, depths, depth_info, seed, cfg, tmp), preview)
     return out
 
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..camera import Camera, undistort_colmap_model
 from ..errors import InputError
-from ..io import is_image, list_images, read_colmap_model, read_image
+from ..io import fit_max_side, is_image, list_images, read_colmap_model, read_image
 
 log = logging.getLogger(__name__)
 
@@ -157,11 +157,7 @@ def load_capture(real_dir: str | Path, max_side: int = 480, n_reference: int | N
         h, w = img.shape[:2]
         if (w, h) != (cam.width, cam.height):
             raise InputError(f"{path}: image is {w}×{h} but the COLMAP model says {cam.width}×{cam.height}")
-        s = min(1.0, max_side / max(w, h))
-        if s < 1.0:
-            nw, nh = max(1, round(w * s)), max(1, round(h * s))
-            img = cv2.resize(img, (nw, nh), interpolation=cv2.INTER_AREA)
-            cam = cam.resized(nw, nh)
+        img, cam = fit_max_side(img, cam, max_side)
         stem = Path(n).stem
         if stem in images:
             raise InputError(f"{root}: two images share the name {stem!r}; rename one")
