@@ -20,6 +20,7 @@ from prefect import flow
 from prefect.runtime import flow_run
 
 import tasks
+from flows import ops
 from oscd_core.io import list_images
 from tasks import FrameSource, RoundConfig, SurveyConfig, steps
 
@@ -101,7 +102,7 @@ def reference_survey(site: str, images: str, store: str, colmap: str | None = No
     run_id = _run_id()
     config = SurveyConfig(sfm=sfm, train=train, pose=pose)
     s = steps.open_site(store, site, create=True, name=name)
-    with one_writer(s, run_id):
+    with ops.site_slot(site), one_writer(s, run_id):
         cams = tasks.reconstruct_cameras(str(images), colmap, _workdir(store, site), config.sfm,
                                          folder_fingerprint(images))
         with gpu_stage():
@@ -125,7 +126,7 @@ def inspection_round(site: str, source: str, store: str, round: int | None = Non
     src = FrameSource(folder=str(source), watch=watch, stop_marker=stop_marker, count=count, timeout=timeout,
                       gt_dir=gt)
     config = RoundConfig(change=change, refine_steps=refine_steps, batch_frames=batch_frames)
-    with one_writer(s, run_id):
+    with ops.site_slot(site), one_writer(s, run_id):
         k = round or steps.next_round(s)
         snapshot = steps.reference_snapshot(s, k)
         with gpu_stage():
@@ -134,6 +135,7 @@ def inspection_round(site: str, source: str, store: str, round: int | None = Non
             refined = tasks.refine.submit(s, snapshot, outcome, config).result()
         metrics = tasks.commit_round(s, k, outcome, refined, src, run_id, steps.round_config_hash(config),
                                      {"online_s": outcome.seconds})
+        ops.publish_round(s, k, metrics)
     return {"site": site, "round": k, "frames": outcome.frames, "localised": outcome.localised,
             **{key: v for key, v in metrics.items() if key not in ("per_frame", "inputs")}}
 

@@ -16,6 +16,7 @@ from prefect.cache_policies import INPUTS, NO_CACHE, TASK_SOURCE
 from oscd_core.errors import OscdError
 
 from . import steps
+from .artifacts import round_progress
 from .steps import FrameSource, OnlineOutcome, RoundConfig, ReferenceCameras, SurveyConfig
 
 #: heavy stages: cached on their inputs and on the task's code, results persisted
@@ -73,9 +74,11 @@ def detect_online(site, round: int, snapshot: str, source: FrameSource, config: 
     """The online stage of a round: ONE long-running task over all frames as they arrive."""
     logger = get_run_logger()
     logger.info("round %d: online detection on %s%s", round, source.folder, " (watching)" if source.watch else "")
+    ui_progress = round_progress(site.id, round, source)
 
     def progress(n: int, res: Any) -> None:
         logger.info("round %d: frame %d %s: %s", round, n, res.name, res.status)
+        ui_progress(n)
 
     out = steps.detect_round(site, round, snapshot, source, config, flow_run_id, progress)
     logger.info("round %d: %d frames, %d localised, %.1f s", round, out.frames, out.localised, out.seconds)

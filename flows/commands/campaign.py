@@ -65,6 +65,14 @@ def prefect_env(root: str) -> None:
         os.environ["PREFECT_HOME"] = str(local_state_dir(root) / ".prefect")
     if os.environ.get("PREFECT_HOME"):
         Path(os.environ["PREFECT_HOME"]).expanduser().mkdir(parents=True, exist_ok=True)
+        if "PREFECT_API_URL" not in os.environ:   # a running `oscd server` of this campaign
+            from flows.server import recorded_api_url
+
+            url = recorded_api_url(os.environ["PREFECT_HOME"])
+            if url:
+                os.environ["PREFECT_API_URL"] = url
+    os.environ.setdefault("PREFECT_LOGGING_EXTRA_LOGGERS", "oscd_core,storage,tasks,flows")   # in the run logs
+    os.environ.setdefault("PREFECT_LOGGING_TO_API_WHEN_MISSING_FLOW", "ignore")   # … and quiet outside runs
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("DO_NOT_TRACK", "1")
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
@@ -315,35 +323,24 @@ def history(site: str = typer.Argument(..., help="site id"), as_json: bool = typ
 
 def retry(flow_run_id: str = typer.Argument(..., help="id of a failed reference-survey or inspection-round run"),
           store: Optional[str] = STORE_OPT) -> None:
-    """Re-run a failed flow run with its parameters; finished stages come from the cache."""
-    import uuid
-
+    """Retry a failed flow run in place (same run, its history stays one run); finished stages come from the cache."""
     root = campaign_root(store)
-    try:
-        run_uuid = uuid.UUID(flow_run_id)
-    except ValueError:
-        raise InputError(f"{flow_run_id!r} is not a flow-run id (a UUID, shown by `oscd history --json` "
-                         "as flow_run_id)") from None
     flows = _flows(root)
-    from prefect.client.orchestration import get_client
-    from prefect.exceptions import ObjectNotFound
+    from flows.ops import read_run, retry_in_place
 
-    with get_client(sync_client=True) as client:
-        try:
-            run = client.read_flow_run(run_uuid)
-        except ObjectNotFound:
-            raise InputError(f"no flow run {flow_run_id} in this Prefect database "
-                             f"({os.environ.get('PREFECT_HOME') or os.environ.get('PREFECT_API_URL')})") from None
-        flow_name = client.read_flow(run.flow_id).name
+    run, flow_name = read_run(flow_run_id)
     fn = flows.FLOWS.get(flow_name)
     if fn is None:
         raise InputError(f"flow run {flow_run_id} is a {flow_name!r} run; oscd retries only {sorted(flows.FLOWS)}")
     if run.state is not None and run.state.is_completed():
         typer.echo(f"flow run {flow_run_id} ({flow_name}) already completed; nothing to retry")
         return
-    typer.echo(f"re-running {flow_name} with the parameters of {flow_run_id} ({run.state_name})")
-    out = fn(**dict(run.parameters))
-    typer.echo(json.dumps(out, default=str))
+    if run.state is not None and not run.state.is_final():
+        raise InputError(f"flow run {flow_run_id} is {run.state_name}, not finished; retry it once it failed")
+    typer.echo(f"retrying {flow_name} run {flow_run_id} ({run.state_name}) in place")
+    out = retry_in_place(run, fn, echo=typer.echo)
+    if out is not None:
+        typer.echo(json.dumps(out, default=str))
 
 
 def export(site: str = typer.Argument(...), out: Optional[Path] = typer.Argument(None, help="output .ply or .splat"),
@@ -364,29 +361,40 @@ def export(site: str = typer.Argument(...), out: Optional[Path] = typer.Argument
 # ---------------------------------------------------------------------------------------
 # serve (deployments with cron schedules), report, demo
 # ---------------------------------------------------------------------------------------
+#: optional keys of a schedule, passed to inspection_round as they are
+SCHEDULE_PARAMS = ("round", "count", "stop_marker", "change", "refine_steps", "batch_frames")
+
+
 def build_deployments(flows, root: str, schedules: list[dict]):
-    """One inspection-round deployment per site schedule {site, cron, images, [watch, timeout, gt]}."""
+    """One inspection-round deployment per site schedule {site, cron | every (s), images, [watch,
+    timeout, gt, …]}; at most one run of a deployment at a time (concurrency_limit=1)."""
+    from datetime import timedelta
+
     deps = []
     for sch in schedules:
-        missing = [k for k in ("site", "cron", "images") if k not in sch]
-        if missing:
-            raise InputError(f"schedule {sch} lacks {missing}; give site, cron and images")
+        missing = [k for k in ("site", "images") if k not in sch]
+        if missing or ("cron" in sch) == ("every" in sch):
+            raise InputError(f"schedule {sch} needs site, images and one of cron or every (seconds)")
         params = {"site": sch["site"], "source": str(sch["images"]), "store": root,
-                  "watch": bool(sch.get("watch", True)), "timeout": sch.get("timeout", 600.0), "gt": sch.get("gt")}
-        deps.append(flows.inspection_round.to_deployment(name=f"round-{sch['site']}", cron=sch["cron"],
-                                                         parameters=params, tags=["oscd", f"site:{sch['site']}"]))
+                  "watch": bool(sch.get("watch", True)), "timeout": sch.get("timeout", 600.0), "gt": sch.get("gt"),
+                  **{k: sch[k] for k in SCHEDULE_PARAMS if k in sch}}
+        when = {"cron": sch["cron"]} if "cron" in sch else {"interval": timedelta(seconds=float(sch["every"]))}
+        deps.append(flows.inspection_round.to_deployment(name=f"round-{sch['site']}", parameters=params,
+                                                         tags=["oscd", f"site:{sch['site']}"], concurrency_limit=1,
+                                                         **when))
     return deps
 
 
 def serve(
     site: Optional[str] = typer.Option(None, "--site", help="site to schedule (with --cron and --images)"),
     cron: Optional[str] = typer.Option(None, "--cron", help="cron schedule, e.g. '0 6 * * 1' (Mondays 06:00)"),
+    every: Optional[float] = typer.Option(None, "--every", help="instead of --cron: a round every N seconds"),
     images: Optional[Path] = typer.Option(None, "--images", help="folder the site's frames arrive in"),
     schedules: Optional[Path] = typer.Option(None, "--schedules", help="JSON list of {site, cron, images, ...}"),
     dry_run: bool = typer.Option(False, "--dry-run", help="print the deployments and exit"),
     store: Optional[str] = STORE_OPT,
 ) -> None:
-    """Serve inspection-round deployments with a cron schedule per site (Prefect `serve`)."""
+    """Serve inspection-round deployments on a schedule per site (needs `oscd server` running)."""
     root = campaign_root(store)
     items: list[dict] = []
     if schedules is not None:
@@ -394,10 +402,11 @@ def serve(
             items = json.loads(Path(schedules).read_text())
         except (OSError, ValueError) as exc:
             raise InputError(f"cannot read schedules {schedules}: {exc}") from None
-    if site or cron or images:
-        if not (site and cron and images):
-            raise InputError("give --site, --cron and --images together (or --schedules FILE)")
-        items.append({"site": site, "cron": cron, "images": str(images.resolve())})
+    if site or cron or every or images:
+        if not (site and (cron or every) and images) or (cron and every):
+            raise InputError("give --site, --cron (or --every) and --images together (or --schedules FILE)")
+        items.append({"site": site, "images": str(images.resolve()),
+                      **({"cron": cron} if cron else {"every": every})})
     if not items:
         raise InputError("nothing to serve: give --site/--cron/--images or --schedules FILE")
     from storage import CampaignStore
@@ -411,6 +420,14 @@ def serve(
         typer.echo(f"deployment {d.name}: {d.parameters['site']} on {json.dumps([str(s.schedule) for s in d.schedules])}")
     if dry_run:
         return
+    from flows.server import healthy
+
+    api = os.environ.get("PREFECT_API_URL")
+    if not api or not healthy(api):
+        raise InputError(f"no Prefect server answers at {api} (start `oscd server`, or fix PREFECT_API_URL)" if api else
+                         "oscd serve needs a running Prefect server (the zero-setup one runs no scheduler): "
+                         "start `oscd server` for this campaign first, or set PREFECT_API_URL")
+    typer.echo(f"serving on {api}; Ctrl-C stops (the deployments are paused)")
     from prefect import serve as prefect_serve
 
     prefect_serve(*deps)
@@ -425,6 +442,10 @@ def report(site: str = typer.Argument(...), round: Optional[int] = typer.Option(
     pages = write_report(s, out, rounds=None if round is None else [round])
     for p in pages:
         typer.echo(str(p))
+    if pages:   # a link artifact in the Prefect UI, when a server is configured
+        from flows.ops import publish_report_link
+
+        publish_report_link(site, pages[0], round)
 
 
 def demo(
