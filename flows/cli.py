@@ -33,6 +33,7 @@ COMMAND_MODULES = [
     "flows.commands.detect",
     "flows.commands.campaign",
     "flows.commands.view",
+    "flows.commands.ops",
 ]
 
 for _name in COMMAND_MODULES:
