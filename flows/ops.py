@@ -16,6 +16,7 @@ import logging
 import os
 import threading
 import time
+import warnings
 from contextlib import contextmanager
 from typing import Any
 
@@ -191,9 +192,11 @@ def publish_report_link(site_id: str, page, round: int | None = None) -> bool:
     from prefect.artifacts import create_link_artifact
 
     try:
-        create_link_artifact(Path(page).resolve().as_uri(), link_text=f"report: site {site_id}"
-                             + (f" round {round}" if round is not None else ""),
-                             key=artifact_key(site_id, "report"), description="oscd HTML report")
+        with warnings.catch_warnings():   # outside a run Prefect 3.9 warns that this is deprecated
+            warnings.simplefilter("ignore", FutureWarning)
+            create_link_artifact(Path(page).resolve().as_uri(), link_text=f"report: site {site_id}"
+                                 + (f" round {round}" if round is not None else ""),
+                                 key=artifact_key(site_id, "report"), description="oscd HTML report")
         return True
     except Exception as exc:  # noqa: BLE001
         log.info("no report link artifact (%s)", exc)
