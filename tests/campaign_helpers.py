@@ -103,6 +103,29 @@ def round1_store(dest: Path) -> Path:
     return _copy(_round1_template(), dest)
 
 
+def fail_refinement_once(monkeypatch) -> dict[str, int]:
+    """Count the online-detection calls and make the first post-refinement fail (injected);
+    returns the live counts {"detect": n, "refine": m}."""
+    from tasks import steps
+
+    calls = {"detect": 0, "refine": 0}
+    real_detect, real_refine = steps.detect_round, steps.refine_round
+
+    def counting_detect(*a, **kw):
+        calls["detect"] += 1
+        return real_detect(*a, **kw)
+
+    def failing_once_refine(*a, **kw):
+        calls["refine"] += 1
+        if calls["refine"] == 1:
+            raise RuntimeError("post-refinement crashed (injected)")
+        return real_refine(*a, **kw)
+
+    monkeypatch.setattr(steps, "detect_round", counting_detect)
+    monkeypatch.setattr(steps, "refine_round", failing_once_refine)
+    return calls
+
+
 def oscd(*args: str, capsys) -> tuple[int, str, str]:
     """Run `oscd ARGS` in this process (same Prefect harness); (exit code, stdout, stderr)."""
     from flows.cli import main

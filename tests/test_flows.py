@@ -137,25 +137,10 @@ def test_failed_refinement_rerun_skips_detection(tmp_path, monkeypatch):
 
     from flows.campaign import inspection_round
     from storage import CampaignStore
-    from tasks import steps
 
     root = ch.surveyed_store(tmp_path / "store")
     images, gt = ch.round_dirs(1)
-    calls = {"detect": 0, "refine": 0}
-    real_detect, real_refine = steps.detect_round, steps.refine_round
-
-    def counting_detect(*a, **kw):
-        calls["detect"] += 1
-        return real_detect(*a, **kw)
-
-    def failing_once_refine(*a, **kw):
-        calls["refine"] += 1
-        if calls["refine"] == 1:
-            raise RuntimeError("post-refinement crashed (injected)")
-        return real_refine(*a, **kw)
-
-    monkeypatch.setattr(steps, "detect_round", counting_detect)
-    monkeypatch.setattr(steps, "refine_round", failing_once_refine)
+    calls = ch.fail_refinement_once(monkeypatch)
     kwargs = dict(gt=str(gt), change=ch.CHANGE, refine_steps=ch.REFINE_STEPS, batch_frames=4)
     failed = inspection_round(ch.SITE, str(images), str(root), return_state=True, **kwargs)
     assert failed.is_failed() and "injected" in failed.message
@@ -164,7 +149,7 @@ def test_failed_refinement_rerun_skips_detection(tmp_path, monkeypatch):
     assert site.rounds()[0].stages == ["detect"]           # the online stage's commits stay
     n_commits = len(site.history())
 
-    # `oscd retry FLOW_RUN_ID`: the same flow with the recorded parameters
+    # `oscd retry FLOW_RUN_ID`: the same run again (in place), with its recorded parameters
     from flows.commands.campaign import retry
 
     retry(str(failed.state_details.flow_run_id), store=str(root))
@@ -173,13 +158,17 @@ def test_failed_refinement_rerun_skips_detection(tmp_path, monkeypatch):
     assert [c.stage for c in site.history()[: len(site.history()) - n_commits]] == ["refine"]
     with get_client(sync_client=True) as client:
         runs = [r for r in client.read_flow_runs() if r.parameters.get("store") == str(root)]
-        assert sorted(r.state_name for r in runs) == ["Completed", "Failed"]
-        rerun = next(r for r in runs if r.state_name == "Completed")
+        assert [r.state_name for r in runs] == ["Completed"]     # one run in the history, retried in place
+        rerun = runs[0]
+        assert rerun.id == failed.state_details.flow_run_id and rerun.run_count >= 2
         from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
 
         tasks = client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[rerun.id])))
-    states = {t.name.rsplit("-", 1)[0]: t.state_name for t in tasks}
-    assert states["detect-online"] == "Cached" and states["post-refine"] == "Completed"
+    states: dict[str, list[str]] = {}
+    for t in tasks:   # both attempts of the run: detection ran once, then came from the cache
+        states.setdefault(t.name.rsplit("-", 1)[0], []).append(t.state_name)
+    assert sorted(states["detect-online"]) == ["Cached", "Completed"]
+    assert sorted(states["post-refine"]) == ["Completed", "Failed"]
 
 
 def test_second_writer_gets_one_clear_error(tmp_path):
