@@ -200,6 +200,26 @@ def test_serve_without_a_server_stops_with_one_line(tmp_path, capsys, monkeypatc
     assert code == 2 and len(lines) == 1 and lines[0].startswith("error: no Prefect server answers at http://127.0.0.1:9")
 
 
+def test_campaign_commands_use_the_running_oscd_server(tmp_path, monkeypatch):
+    """While `oscd server` of a campaign runs (its URL recorded in PREFECT_HOME, its process
+    alive), that campaign's commands talk to it; a dead server's record is ignored."""
+    from flows.commands.campaign import prefect_env
+    from flows.server import SERVER_FILE
+
+    monkeypatch.setenv("PREFECT_HOME", str(tmp_path))
+    monkeypatch.delenv("PREFECT_API_URL", raising=False)
+    record = {"pid": os.getpid(), "api_url": "http://127.0.0.1:4321/api"}
+    (tmp_path / SERVER_FILE).write_text(json.dumps(record))
+    prefect_env(str(tmp_path / "campaign"))
+    assert os.environ["PREFECT_API_URL"] == record["api_url"]
+    monkeypatch.delenv("PREFECT_API_URL")
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (tmp_path / SERVER_FILE).write_text(json.dumps({**record, "pid": dead.pid}))
+    prefect_env(str(tmp_path / "campaign"))
+    assert "PREFECT_API_URL" not in os.environ
+
+
 # ---------------------------------------------------------------------------------------
 # against the module's server
 # ---------------------------------------------------------------------------------------
