@@ -12,7 +12,7 @@ import typer
 from .campaign import STORE_OPT, _echo_json, _flows, _open_site, campaign_root
 
 
-def server(port: Optional[int] = typer.Option(None, "--port", help="port on 127.0.0.1 (default: a free one)"),
+def server(port: int = typer.Option(4200, "--port", help="port on 127.0.0.1 (Prefect's default 4200)"),
            store: Optional[str] = STORE_OPT) -> None:
     """Start a Prefect server (API, UI, scheduler) on the campaign's PREFECT_HOME; print its URL."""
     from oscd_core.errors import InputError
