@@ -114,12 +114,14 @@ def reference_survey(site: str, images: str, store: str, colmap: str | None = No
             "psnr_train": result.psnr_train, "psnr_heldout": result.psnr_heldout, "images": len(cams.cameras)}
 
 
-@flow(name=ROUND_FLOW, description="online detection (frames as they arrive) → post-refinement → commit + tag")
+@flow(name=ROUND_FLOW, description="online detection (frames as they arrive) → post-refinement → scene update "
+                                   "→ commit + tag")
 def inspection_round(site: str, source: str, store: str, round: int | None = None, watch: bool = False,
                      stop_marker: str = steps.STOP_MARKER, count: int | None = None, timeout: float | None = None,
                      gt: str | None = None, change: str | dict = "cpu", refine_steps: int | None = None,
-                     batch_frames: int = 8) -> dict:
-    """Run inspection round `round` (default: the next) of a site on the frames of `source`."""
+                     batch_frames: int = 8, update: bool = True, update_preset: str | dict = "cpu") -> dict:
+    """Run inspection round `round` (default: the next) of a site on the frames of `source`;
+    `update=False` skips the scene update (round k+1 then compares against round k-1's scene)."""
     run_id = _run_id()
     s = steps.open_site(store, site)
     src = FrameSource(folder=str(source), watch=watch, stop_marker=stop_marker, count=count, timeout=timeout,
@@ -132,8 +134,13 @@ def inspection_round(site: str, source: str, store: str, round: int | None = Non
             outcome = tasks.detect_online.submit(s, k, snapshot, src, config, run_id).result()
         with gpu_stage():
             refined = tasks.refine.submit(s, snapshot, outcome, config).result()
-        metrics = tasks.commit_round(s, k, outcome, refined, src, run_id, steps.round_config_hash(config),
-                                     {"online_s": outcome.seconds})
+        updated = None
+        if update:
+            with gpu_stage():
+                updated = tasks.update_scene.submit(s, k, snapshot, refined, src, update_preset).result()
+        cfg_hash = steps.round_config_hash(config)
+        metrics = tasks.commit_round(s, k, outcome, refined, src, run_id, cfg_hash, {"online_s": outcome.seconds},
+                                     updated)
     return {"site": site, "round": k, "frames": outcome.frames, "localised": outcome.localised,
             **{key: v for key, v in metrics.items() if key not in ("per_frame", "inputs")}}
 

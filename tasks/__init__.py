@@ -88,11 +88,23 @@ def refine(site, snapshot: str, outcome: OnlineOutcome, config: RoundConfig):
     return steps.refine_round(site, snapshot, outcome, config)
 
 
+@task(name="update-scene", cache_policy=CACHED, persist_result=True, retries=1, retry_delay_seconds=1,
+      retry_condition_fn=not_user_error)
+def update_scene(site, round: int, snapshot: str, refined, source: FrameSource, config: str | dict = "cpu"):
+    """The change-guided scene update of the round's reference (computes; the commit writes it)."""
+    logger = get_run_logger()
+    logger.info("round %d: change-guided scene update (preset %s)", round, config)
+    upd = steps.update_round(site, round, snapshot, refined, source, config)
+    logger.info("round %d: scene update: %d removed, %d added, %d colour-adapted; %d Gaussians; %.1f s", round,
+                upd.removed, upd.added, upd.adapted, len(upd.gaussians), upd.seconds.get("total", 0.0))
+    return upd
+
+
 @task(name="commit-round", cache_policy=NO_CACHE, retries=2, retry_delay_seconds=1,
       retry_condition_fn=not_user_error)
 def commit_round(site, round: int, outcome: OnlineOutcome, refined, source: FrameSource,
-                 flow_run_id: str | None, cfg_hash: str, timings: dict | None = None) -> dict:
-    metrics = steps.commit_round(site, round, outcome, refined, source, flow_run_id, cfg_hash, timings)
+                 flow_run_id: str | None, cfg_hash: str, timings: dict | None = None, update=None) -> dict:
+    metrics = steps.commit_round(site, round, outcome, refined, source, flow_run_id, cfg_hash, timings, update)
     get_run_logger().info("site %s: round %d committed and tagged (F1 %s)", site.id, round,
                           f"{metrics['f1']:.3f}" if "f1" in metrics else "n/a")
     return metrics
@@ -100,4 +112,4 @@ def commit_round(site, round: int, outcome: OnlineOutcome, refined, source: Fram
 
 __all__ = ["CACHED", "FrameSource", "OnlineOutcome", "RoundConfig", "ReferenceCameras", "SurveyConfig",
            "build_pose_index", "commit_reference", "commit_round", "detect_online", "not_user_error",
-           "reconstruct_cameras", "refine", "steps", "train_reference"]
+           "reconstruct_cameras", "refine", "steps", "train_reference", "update_scene"]

@@ -23,7 +23,9 @@ from oscd_core.metrics import evaluate_masks
 from oscd_core.pose import PoseIndex
 
 from .settings import FrameSource, RoundConfig, change_config, round_config_hash
-from .store import DETECT_STAGE, REFINE_STAGE, next_round, site_camera
+from storage.schema import SPLAT_FIELDS
+
+from .store import DETECT_STAGE, REFINE_STAGE, UPDATE_STAGE, next_round, site_camera
 
 log = logging.getLogger(__name__)
 
@@ -160,8 +162,10 @@ def score_round(masks: Mapping[str, np.ndarray], gt_dir: str | None) -> dict[str
 
 def commit_round(site, round: int, outcome: OnlineOutcome, refined: Mapping[str, np.ndarray],
                  source: FrameSource, flow_run_id: str | None, cfg_hash: str,
-                 timings: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """The round's last commit: refined masks, metrics vs GT (when known), timings; tag round-NNN."""
+                 timings: Mapping[str, Any] | None = None, update=None) -> dict[str, Any]:
+    """The round's last commits: refined masks, metrics vs GT (when known), timings; then,
+    with the scene `update` (a `tasks.update.RoundUpdate`), the updated splat written by
+    Gaussian id in its own commit (`stage: update`). The last commit is tagged round-NNN."""
     if round in site.completed_rounds():
         raise StoreError(f"round {round} of site {site.id!r} is already complete; run round "
                          f"{next_round(site)} instead")
@@ -185,11 +189,42 @@ def commit_round(site, round: int, outcome: OnlineOutcome, refined: Mapping[str,
                         "evaluated": scores_refined["evaluated"],
                         "per_frame": {n: {"online": scores_online["per_frame"][n], "refined": s}
                                       for n, s in scores_refined["per_frame"].items()}})
-    with site.stage(REFINE_STAGE, round, flow_run_id=flow_run_id, config_hash=cfg_hash, complete_round=True) as tx:
+    with site.stage(REFINE_STAGE, round, flow_run_id=flow_run_id, config_hash=cfg_hash,
+                    complete_round=update is None) as tx:
         if len(stored):
             tx.write_masks("refined", block, 0)
         tx.set_metrics(metrics)
         if timings:
             tx.set_timings(dict(timings))
-    metrics["snapshot_id"] = tx.snapshot_id
+    if update is not None:
+        metrics["update"] = commit_update(site, round, update, flow_run_id, cfg_hash)
+        metrics["snapshot_id"] = metrics["update"].pop("snapshot_id")
+    else:
+        metrics["snapshot_id"] = tx.snapshot_id
     return metrics
+
+
+def commit_update(site, round: int, update, flow_run_id: str | None, cfg_hash: str) -> dict[str, Any]:
+    """The scene update's commit: the splat by id (only changed chunks rewritten), the
+    site's id high-water mark, the update's metrics; completes and tags the round."""
+    from .update import NEXT_ID_ATTR
+
+    record = update.metrics()
+    size0 = site.disk_bytes()
+    with site.stage(UPDATE_STAGE, round, flow_run_id=flow_run_id, config_hash=cfg_hash, complete_round=True) as tx:
+        before = int(site.view().info().attrs.get(NEXT_ID_ATTR, 0))
+        stats = tx.write_splat(update.gaussians)
+        tx.set_site(**{NEXT_ID_ATTR: max(before, int(update.next_id))})
+        row_bytes = sum(int(np.prod(a.shape[1:], dtype=np.int64)) * a.dtype.itemsize
+                        for a in (tx.root[f"reference/splat/{n}"] for n in SPLAT_FIELDS))
+        chunk_rows = int(tx.root["reference/splat/gaussian_id"].chunks[0])
+        record.update({"chunks_written": stats.chunks_written, "chunks_total": stats.chunks_total,
+                       "splat_written_mib": round_mib(stats.chunks_written / len(SPLAT_FIELDS) * chunk_rows
+                                                      * row_bytes)})
+        tx.set_metrics({"update": record})
+        tx.set_timings({"update_s": update.seconds})
+    return {**record, "commit_mib": round_mib(site.disk_bytes() - size0), "snapshot_id": tx.snapshot_id}
+
+
+def round_mib(nbytes: float) -> float:
+    return round(float(nbytes) / 2 ** 20, 3)

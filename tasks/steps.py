@@ -9,12 +9,14 @@ from .rounds import (OnlineOutcome, commit_round, detect_round, iter_frames, loa
                      score_round)
 from .settings import (STOP_MARKER, FrameSource, RoundConfig, SurveyConfig, change_config, config_hash,
                        round_config_hash)
-from .store import (DETECT_STAGE, REFINE_STAGE, SURVEY_STAGE, check_site_free, flow_lock, next_round, open_site,
-                    open_store, reference_snapshot, site_camera)
+from .store import (DETECT_STAGE, REFINE_STAGE, SURVEY_STAGE, UPDATE_STAGE, check_site_free, flow_lock,
+                    next_round, open_site, open_store, reference_snapshot, site_camera)
 from .survey import (ReferenceCameras, build_reference_pose_index, commit_reference, reconstruct_cameras,
                      train_reference_scene)
+from .update import NEXT_ID_ATTR, RoundUpdate, heldout_indices, update_config, update_round
 
-__all__ = ["DETECT_STAGE", "REFINE_STAGE", "STOP_MARKER", "SURVEY_STAGE", "FrameSource", "OnlineOutcome",
+__all__ = ["DETECT_STAGE", "NEXT_ID_ATTR", "REFINE_STAGE", "RoundUpdate", "UPDATE_STAGE", "heldout_indices",
+           "update_config", "update_round", "STOP_MARKER", "SURVEY_STAGE", "FrameSource", "OnlineOutcome",
            "ReferenceCameras", "RoundConfig", "SurveyConfig", "build_reference_pose_index", "change_config",
            "check_image_folder", "check_site_free", "commit_reference", "commit_round", "config_hash",
            "detect_round", "flow_lock", "iter_frames", "load_reference", "next_round", "open_site", "open_store",

@@ -12,6 +12,7 @@ from storage import CampaignStore, SiteLock, round_tag
 SURVEY_STAGE = "survey"
 DETECT_STAGE = "detect"
 REFINE_STAGE = "refine"
+UPDATE_STAGE = "update"
 
 
 def open_store(root: str | Path):

@@ -123,12 +123,12 @@ def test_inspection_round_watches_a_folder_being_filled(tmp_path):
     site = CampaignStore(root).site(ch.SITE)
     assert site.completed_rounds() == [0, 1]
     summary = site.round_summary(1)
-    assert summary.status == "complete" and summary.stages == ["detect", "refine"] and summary.frames == 6
+    assert summary.status == "complete" and summary.stages == ["detect", "refine", "update"] and summary.frames == 6
     assert all(f.refined_fraction is not None for f in summary.frame_changes)
     # the online stage committed its masks in batches while it ran: start, 4 frames, 2 frames, done
     detect = [c for c in site.history() if c.stage == "detect"]
     assert [c.metadata.get("batch") for c in reversed(detect)] == [0, 1, 2, 2]
-    assert site.history()[0].stage == "refine" and "round-001" in site.history()[0].tags
+    assert site.history()[0].stage == "update" and "round-001" in site.history()[0].tags
     assert site.masks(1, 0, "refined").shape == (120, 160)
 
 
@@ -170,7 +170,7 @@ def test_failed_refinement_rerun_skips_detection(tmp_path, monkeypatch):
     retry(str(failed.state_details.flow_run_id), store=str(root))
     assert calls == {"detect": 1, "refine": 2}             # detection did not run again
     assert site.completed_rounds() == [0, 1]
-    assert [c.stage for c in site.history()[: len(site.history()) - n_commits]] == ["refine"]
+    assert [c.stage for c in site.history()[: len(site.history()) - n_commits]] == ["update", "refine"]
     with get_client(sync_client=True) as client:
         runs = [r for r in client.read_flow_runs() if r.parameters.get("store") == str(root)]
         assert sorted(r.state_name for r in runs) == ["Completed", "Failed"]
@@ -209,3 +209,116 @@ def test_inspection_round_on_a_dask_cluster_with_a_gpu_resource(tmp_path):
     out = run(ch.SITE, str(images), str(root), gt=str(gt), change=ch.CHANGE, refine_steps=ch.REFINE_STEPS)
     assert out["round"] == 1 and out["frames"] == 6
     assert CampaignStore(root).site(ch.SITE).completed_rounds() == [0, 1]
+
+
+# ---------------------------------------------------------------------------------------
+# the scene update stage (issue 11)
+# ---------------------------------------------------------------------------------------
+def _round2_stale_rate(root: Path, update: bool) -> tuple[float, dict]:
+    """Run round 2 on `root` (round 1 done); the stale-change rate of its refined masks."""
+    from flows.campaign import inspection_round
+    from oscd_core.eval.campaign import stale_change_rate, stale_regions
+    from storage import CampaignStore
+
+    images, gt = ch.round_dirs(2)
+    out = inspection_round(ch.SITE, str(images), str(root), gt=str(gt), change=ch.CHANGE,
+                           refine_steps=ch.REFINE_STEPS, batch_frames=4, update=update)
+    site = CampaignStore(root).site(ch.SITE)
+    names = [str(n) for n in site.view().frames(2)["names"]]
+    masks = {n: site.masks(2, i, "refined") for i, n in enumerate(names)}
+    return stale_change_rate(masks, stale_regions(ch.tiny_site(), 2)), out
+
+
+def test_update_stage_commits_the_updated_splat_and_round_2_reads_it(tmp_path):
+    from storage import CampaignStore
+
+    root = ch.round1_store(tmp_path / "store")
+    site = CampaignStore(root).site(ch.SITE)
+    head = site.history()[0]
+    assert head.stage == "update" and "round-001" in head.tags
+    assert site.history()[1].stage == "refine" and not site.history()[1].tags
+    s1 = site.round_summary(1)
+    assert s1.stages == ["detect", "refine", "update"]
+    upd = s1.metrics["update"]
+    assert upd["added"] > 0 and upd["psnr_heldout"] is not None and upd["heldout"]
+    assert s1.splat is not None and s1.splat.added == upd["added"] and s1.splat.removed == upd["removed"]
+    ref0, ref1 = site.reference_splat(round=0), site.reference_splat(round=1)
+    assert len(ref1) == upd["gaussians"] and not np.array_equal(ref0.ids.numpy(), ref1.ids.numpy())
+    high = site.view().info().attrs["next_gaussian_id"]
+    assert high > int(ref1.ids.max()) and high >= int(ref0.ids.max()) + 1 + upd["added"]
+
+    rate, out = _round2_stale_rate(root, update=True)
+    assert out["update"]["added"] >= 0
+    s2 = site.round_summary(2)
+    assert s2.stages == ["detect", "refine", "update"]
+    ref2 = site.reference_splat(round=2)
+    new2 = np.setdiff1d(ref2.ids.numpy(), ref1.ids.numpy())
+    assert len(new2) == 0 or new2.min() >= high                          # no id of an earlier round comes back
+    assert site.view().info().attrs["next_gaussian_id"] >= high
+    # round 2 compared against the splat round 1 left (its reference snapshot is round-001's tag)
+    tagged = site.view(snapshot=site.repo.lookup_tag("round-001")).reference_splat(as_numpy=True)
+    assert np.array_equal(ref1.ids.numpy(), tagged["gaussian_id"])
+    (tmp_path / "stale.txt").write_text(str(rate))
+    assert rate < 0.01
+
+
+def test_failed_update_rerun_skips_detection(tmp_path, monkeypatch):
+    """The update stage fails (on every try of the first run: it is retried once); the
+    re-run takes detection and refinement from Prefect's cache and commits the round."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
+
+    from flows.campaign import inspection_round
+    from flows.commands.campaign import retry
+    from storage import CampaignStore
+    from tasks import steps
+
+    root = ch.surveyed_store(tmp_path / "store")
+    images, gt = ch.round_dirs(1)
+    calls = {"detect": 0, "update": 0}
+    failing = {"on": True}
+    real_detect, real_update = steps.detect_round, steps.update_round
+
+    def counting_detect(*a, **kw):
+        calls["detect"] += 1
+        return real_detect(*a, **kw)
+
+    def failing_update(*a, **kw):
+        calls["update"] += 1
+        if failing["on"]:
+            raise RuntimeError("scene update crashed (injected)")
+        return real_update(*a, **kw)
+
+    monkeypatch.setattr(steps, "detect_round", counting_detect)
+    monkeypatch.setattr(steps, "update_round", failing_update)
+    kwargs = dict(gt=str(gt), change=ch.CHANGE, refine_steps=ch.REFINE_STEPS, batch_frames=4)
+    failed = inspection_round(ch.SITE, str(images), str(root), return_state=True, **kwargs)
+    assert failed.is_failed() and "injected" in failed.message
+    site = CampaignStore(root).site(ch.SITE)
+    assert site.completed_rounds() == [0] and site.rounds()[0].stages == ["detect"]
+    assert calls == {"detect": 1, "update": 2}                 # the task's one retry failed too
+    failing["on"] = False
+    retry(str(failed.state_details.flow_run_id), store=str(root))
+    assert calls == {"detect": 1, "update": 3}
+    assert site.completed_rounds() == [0, 1] and site.history()[0].stage == "update"
+    with get_client(sync_client=True) as client:
+        runs = [r for r in client.read_flow_runs() if r.parameters.get("store") == str(root)]
+        rerun = next(r for r in runs if r.state_name == "Completed")
+        task_runs = client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[rerun.id])))
+    states = {t.name.rsplit("-", 1)[0]: t.state_name for t in task_runs}
+    assert states["detect-online"] == "Cached" and states["post-refine"] == "Cached"
+    assert states["update-scene"] == "Completed"
+
+
+def test_without_the_update_round_2_reflags_round_1s_changes(tmp_path):
+    from flows.campaign import inspection_round
+    from storage import CampaignStore
+
+    root = ch.surveyed_store(tmp_path / "store")
+    images, gt = ch.round_dirs(1)
+    inspection_round(ch.SITE, str(images), str(root), gt=str(gt), change=ch.CHANGE, refine_steps=ch.REFINE_STEPS,
+                     batch_frames=4, update=False)
+    site = CampaignStore(root).site(ch.SITE)
+    assert site.round_summary(1).stages == ["detect", "refine"] and site.history()[0].stage == "refine"
+    rate, _ = _round2_stale_rate(root, update=False)
+    assert rate > 0.01

@@ -1,0 +1,82 @@
+"""Multi-round campaign scores on a synthetic site (issue 11, "Multi-round campaigns").
+
+A round's GT masks mark only that round's changes (against the site as round k-1 left
+it). A round whose reference was never updated also flags the changes of earlier
+rounds again: the *stale-change rate* of round k is the share of its frames' pixels that
+are flagged and lie on an earlier round's change only. Where an earlier change is seen
+is approximated by the image hulls of its 3D boxes (before and after the change, from
+the site's manifest) projected into round k's GT cameras, minus round k's own GT mask
+(an over-estimate of the region near an occluder: a conservative rate).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..camera import Camera
+from ..io import load_gt_masks, read_colmap_model
+from ..synthetic.generate import load_manifest
+
+
+def _box_corners(box: Mapping) -> np.ndarray:
+    lo, hi = np.asarray(box["min"], float), np.asarray(box["max"], float)
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
+def box_hull(cam: Camera, box: Mapping) -> np.ndarray:
+    """H×W bool: the convex hull of a 3D box's projected corners (empty when a corner is
+    behind the camera)."""
+    out = np.zeros((cam.height, cam.width), np.uint8)
+    pts = _box_corners(box)
+    depth = cam.to_camera(pts)[:, 2]
+    if (depth <= 1e-6).any():
+        return out.astype(bool)
+    uv, _ = cam.project(pts)
+    hull = cv2.convexHull(np.round(np.asarray(uv, np.float64) - 0.5).astype(np.int32))   # pixel centres at +0.5
+    cv2.fillConvexPoly(out, hull, 1)
+    return out.astype(bool)
+
+
+def stale_regions(site: str | Path, k: int) -> dict[str, np.ndarray]:
+    """Per frame of round k (by stem): the pixels that only earlier rounds' changes cover."""
+    site = Path(site)
+    manifest = load_manifest(site)
+    rnd = next(r for r in manifest["rounds"] if r["round"] == k)
+    model = read_colmap_model(site / rnd["inference_dir"] / "sparse_gt")
+    gt = load_gt_masks(site / rnd["gt_mask_dir"])
+    earlier = [c for c in manifest["changes"] if c["round"] < k]
+    out = {}
+    for name, cam in model.cameras.items():
+        stem = Path(name).stem
+        m = np.zeros((cam.height, cam.width), bool)
+        for c in earlier:
+            for key in ("box_before", "box_after"):
+                if c.get(key):
+                    m |= box_hull(cam, c[key])
+        g = gt.get(stem)
+        if g is not None:
+            if g.shape != m.shape:
+                g = cv2.resize(g.astype(np.uint8), (m.shape[1], m.shape[0]), interpolation=cv2.INTER_NEAREST) > 0
+            m &= ~g
+        out[stem] = m
+    return out
+
+
+def stale_change_rate(masks: Mapping[str, np.ndarray], stale: Mapping[str, np.ndarray]) -> float:
+    """Share of all pixels of the frames in `stale` that `masks` flag inside the stale regions."""
+    flagged = total = 0
+    for name, region in stale.items():
+        total += region.size
+        m = masks.get(name)
+        if m is None:
+            continue
+        m = np.asarray(m, bool)
+        if m.shape != region.shape:
+            m = cv2.resize(m.astype(np.uint8), (region.shape[1], region.shape[0]),
+                           interpolation=cv2.INTER_NEAREST) > 0
+        flagged += int((m & region).sum())
+    return flagged / total if total else 0.0
