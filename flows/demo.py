@@ -49,8 +49,52 @@ def demo_site_config(preset: str):
                                    "capture": base.capture.model_copy(update=p["capture"])})
 
 
+def run_rounds(site_dir: Path, store: Path, site_id: str, change, refine_steps: int | None, update: bool = True,
+               update_preset: str | dict = "cpu", echo: Callable[[str], None] = print, prefix: str = "",
+               total: int | None = None, first_step: int = 3) -> list[dict]:
+    """Every inspection round of a synthetic site through `inspection_round` (the survey
+    done); per round: F1 / mIoU vs GT, the stale-change rate (pixels flagged on earlier
+    rounds' changes only, `oscd_core.eval.campaign`), the update's held-out PSNR and
+    counts, seconds, and the store's growth (MiB on disk)."""
+    from flows import campaign
+    from oscd_core.eval.campaign import stale_change_rate, stale_regions
+    from oscd_core.synthetic import load_manifest
+    from storage import CampaignStore
+
+    manifest = load_manifest(site_dir)
+    site = CampaignStore(store).site(site_id)
+    rows = []
+    for i, r in enumerate(manifest["rounds"], start=1):
+        step = f"{first_step + i - 1}/{total} " if total else ""
+        echo(f"{prefix}{step}inspection round {i}: online detection → post-refinement"
+             f"{' → scene update' if update else ''} → commit + tag")
+        t, size0 = time.perf_counter(), site.disk_bytes()
+        res = campaign.inspection_round(site_id, str(site_dir / r["inference_dir"] / "images"), str(store),
+                                        gt=str(site_dir / r["gt_mask_dir"]), change=change,
+                                        refine_steps=refine_steps, update=update, update_preset=update_preset)
+        k = res["round"]
+        names = [str(n) for n in site.view().frames(k)["names"]]
+        masks = {n: site.masks(k, j, "refined") for j, n in enumerate(names)}
+        upd = res.get("update") or {}
+        row = {"round": k, "f1": res.get("f1"), "miou": res.get("miou"), "f1_online": res.get("f1_online"),
+               "miou_online": res.get("miou_online"), "frames": res["frames"], "localised": res["localised"],
+               "stale_rate": stale_change_rate(masks, stale_regions(site_dir, k)),
+               "update_psnr": upd.get("psnr_heldout"), "update_psnr_before": upd.get("psnr_heldout_before"),
+               "update_s": upd.get("seconds"), "removed": upd.get("removed"), "added": upd.get("added"),
+               "adapted": upd.get("adapted"), "store_growth_mib": round((site.disk_bytes() - size0) / 2 ** 20, 3),
+               "seconds": round(time.perf_counter() - t, 1)}
+        rows.append(row)
+        extra = (f"; update: held-out PSNR {_f(row['update_psnr'], '.2f')} dB (reference "
+                 f"{_f(row['update_psnr_before'], '.2f')}), +{row['added']} −{row['removed']} Gaussians, "
+                 f"{row['update_s']:.0f} s" if upd else "")
+        echo(f"{prefix}    round {k}: F1 {_f(row['f1'])} (online {_f(row['f1_online'])}), mIoU {_f(row['miou'])}, "
+             f"stale {100 * row['stale_rate']:.2f} %, {row['localised']}/{row['frames']} localised{extra}; "
+             f"{row['seconds']:.0f} s, store +{row['store_growth_mib']:.2f} MiB")
+    return rows
+
+
 def run_demo(out: str | Path, preset: str = "demo", seed: int = 0, echo: Callable[[str], None] = print,
-             prepare: Callable[[str], None] | None = None) -> dict:
+             prepare: Callable[[str], None] | None = None, update: bool = True) -> dict:
     """Run the whole demo into `out` (synthetic site, campaign store, report); returns the
     JSON summary `{"rounds": [{round, f1, miou, frames, localised}], "store": path, ...}`."""
     if preset not in DEMO_PRESETS:
@@ -87,20 +131,8 @@ def run_demo(out: str | Path, preset: str = "demo", seed: int = 0, echo: Callabl
     echo(f"[demo]     {survey['gaussians']} Gaussians, PSNR train {survey['psnr_train']:.2f} dB, "
          f"held-out {survey['psnr_heldout'] or float('nan'):.2f} dB ({time.perf_counter() - t:.0f} s)")
 
-    rounds = []
-    for i, r in enumerate(manifest["rounds"], start=1):
-        echo(f"[demo] {2 + i}/5 inspection round {i}: online detection → post-refinement → commit + tag")
-        t = time.perf_counter()
-        res = campaign.inspection_round(SITE_ID, str(site_dir / r["inference_dir"] / "images"), str(store),
-                                        gt=str(site_dir / r["gt_mask_dir"]), change=p["change"],
-                                        refine_steps=p["refine_steps"])
-        row = {"round": res["round"], "f1": res.get("f1"), "miou": res.get("miou"), "f1_online": res.get("f1_online"),
-               "miou_online": res.get("miou_online"), "frames": res["frames"], "localised": res["localised"],
-               "seconds": round(time.perf_counter() - t, 1)}
-        rounds.append(row)
-        echo(f"[demo]     round {row['round']}: F1 {_f(row['f1'])} (online {_f(row['f1_online'])}), "
-             f"mIoU {_f(row['miou'])}, {row['localised']}/{row['frames']} frames localised ({row['seconds']:.0f} s)")
-
+    rounds = run_rounds(site_dir, store, SITE_ID, p["change"], p["refine_steps"], update=update, echo=echo,
+                        prefix="[demo] ", total=5)
     echo("[demo] 5/5 history and report")
     from flows.commands.campaign import print_history_table
     from flows.report import history_rows
@@ -113,10 +145,11 @@ def run_demo(out: str | Path, preset: str = "demo", seed: int = 0, echo: Callabl
     seconds = time.perf_counter() - t0
     echo(f"[demo] report: {pages[0]}")
     echo(f"[demo] done in {seconds / 60:.1f} min; store {store}")
-    return {"rounds": [{k: row[k] for k in ("round", "f1", "miou", "frames", "localised")} for row in rounds],
+    return {"rounds": [{k: row[k] for k in ("round", "f1", "miou", "frames", "localised", "update_psnr", "seconds")}
+                       for row in rounds],
             "store": str(store), "site": SITE_ID, "report": str(pages[0]), "seconds": round(seconds, 1),
             "details": rounds}
 
 
-def _f(v) -> str:
-    return "n/a" if v is None else f"{v:.3f}"
+def _f(v, spec: str = ".3f") -> str:
+    return "n/a" if v is None else f"{v:{spec}}"

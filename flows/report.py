@@ -124,10 +124,16 @@ def history_rows(site, upto: int | None = None) -> list[dict]:
     for info in site.rounds():
         if upto is not None and info.round > upto:
             continue
-        m = site.round_summary(info.round).metrics if info.frames else {}
+        summary = site.round_summary(info.round) if info.frames else None
+        m = summary.metrics if summary else {}
+        upd = m.get("update") or {}
+        sp = summary.splat if summary else None
         rows.append({"round": info.round, "status": info.status, "frames": info.frames,
                      "localised": info.localised, "loc": info.localised / info.frames if info.frames else None,
-                     "f1": m.get("f1"), "miou": m.get("miou"), "tag": info.tag, "completed": info.completed})
+                     "f1": m.get("f1"), "miou": m.get("miou"), "tag": info.tag, "completed": info.completed,
+                     "removed": upd.get("removed"), "added": upd.get("added"), "adapted": upd.get("adapted"),
+                     "psnr_heldout": upd.get("psnr_heldout"),
+                     "regions": [r.model_dump(mode="json") for r in sp.regions] if sp is not None and upd else []})
     return rows
 
 
@@ -173,6 +179,42 @@ def _render_reference(gaussians, frames: dict, i: int) -> np.ndarray | None:
 
     with torch.no_grad():
         return rasterize(gaussians, cam).color.clamp(0, 1).cpu().numpy()
+
+
+def _update_section(site, k: int, frames: dict, names: list[str], inputs: dict, assets: Path) -> str:
+    """The scene update of round k: counts, and its held-out frame (used by no update step)
+    rendered from the updated scene beside the real frame."""
+    from oscd_core.io import read_image
+
+    upd = (site.round_summary(k).metrics or {}).get("update")
+    if not upd:
+        return "<h2>Scene update</h2><p>not run this round (--no-update)</p>"
+    text = (f"<h2>Scene update</h2><p>{upd.get('removed')} Gaussians removed, {upd.get('added')} added, "
+            f"{upd.get('adapted')} appearance-adapted, {upd.get('reshaped')} reshaped; {upd.get('gaussians')} "
+            f"Gaussians; {_short(upd.get('seconds'))} s.</p>")
+    name = upd.get("heldout")
+    if not name or name not in names:
+        return text
+    i = names.index(name)
+    path = _find_image(inputs.get("frames_dir"), name)
+    try:
+        updated = site.reference_splat(round=k)
+        render = _render_reference(updated, frames, i)
+    except Exception as exc:  # noqa: BLE001 - a report without the render is still a report
+        log.warning("report: no render of the updated scene of round %d (%s)", k, exc)
+        render = None
+    cells = []
+    if path is not None:
+        cells.append(("real frame", _write_png(assets / f"{name}_heldout_real.png", read_image(path))))
+    if render is not None:
+        cells.append(("updated scene", _write_png(assets / f"{name}_heldout_updated.png", render)))
+    tds = "".join(f'<td><img src="{assets.name}/{src}" alt="{label}"><div class="cap">{label}</div></td>'
+                  for label, src in cells)
+    psnr = upd.get("psnr_heldout")
+    before = upd.get("psnr_heldout_before")
+    cap = (f"held-out frame {html.escape(name)}" + (f" · PSNR {psnr:.2f} dB" if psnr is not None else "")
+           + (f" (round {k - 1}'s scene: {before:.2f} dB)" if before is not None else ""))
+    return text + f'<table class="frames"><tr><td colspan="{len(cells)}">{cap}</td></tr><tr>{tds}</tr></table>'
 
 
 def write_round_page(site, k: int, out: Path, nav: str = "") -> Path:
@@ -246,6 +288,7 @@ def write_round_page(site, k: int, out: Path, nav: str = "") -> Path:
         sp = summary.splat
         splat = (f"<p>Scene: {sp.gaussians_before} → {sp.gaussians_after} Gaussians (+{sp.added} −{sp.removed} "
                  f"~{sp.modified}), {len(sp.regions)} changed region(s).</p>")
+    splat += _update_section(site, k, frames, names, inputs, assets)
     page = f"""<!DOCTYPE html><html><head><meta charset="utf-8">
 <title>oscd · site {html.escape(site.id)} · round {k}</title><style>{_CSS}</style></head><body>
 <nav>{nav}</nav>

@@ -221,10 +221,14 @@ def round_run(
     change: str = typer.Option("cpu", "--change", help="change-detection preset (cpu, gpu, paper)"),
     sets: Optional[list[str]] = typer.Option(None, "--set", help=SET_HELP + ", e.g. --set fusion.n_iter=8"),
     refine_steps: Optional[int] = typer.Option(None, "--refine-steps", help="post-refinement steps"),
+    no_update: bool = typer.Option(False, "--no-update", help="skip the scene update (the next round then "
+                                                              "compares against this round's reference)"),
+    update_preset: str = typer.Option("cpu", "--update-preset", help="scene update preset (cpu, gpu, paper)"),
     dask: Optional[str] = DASK_OPT,
     store: Optional[str] = STORE_OPT,
 ) -> None:
-    """Run the next inspection round of a site: online detection → post-refinement → commit + tag."""
+    """Run the next inspection round of a site: online detection → post-refinement → scene update →
+    commit + tag."""
     from tasks.steps import check_image_folder, next_round, reference_snapshot, site_camera
 
     from oscd_core.change import ChangeConfig
@@ -250,10 +254,16 @@ def round_run(
     run = flows.inspection_round.with_options(task_runner=runner) if runner else flows.inspection_round
     out = run(site, str(images.resolve()), root, watch=watch, stop_marker=stop_marker,
                                  count=count, timeout=timeout, gt=str(gt.resolve()) if gt else None,
-                                 change=change_spec, refine_steps=refine_steps)
+                                 change=change_spec, refine_steps=refine_steps, update=not no_update,
+                                 update_preset=update_preset)
     score = f", F1 {out['f1']:.3f}, mIoU {out['miou']:.3f}" if "f1" in out else ""
     typer.echo(f"site {site}: round {out['round']} committed ({out['frames']} frames, "
                f"{out['localised']} localised{score}), tag round-{out['round']:03d}")
+    if out.get("update"):
+        u = out["update"]
+        typer.echo(f"  scene update: −{u['removed']} +{u['added']} Gaussians, {u['adapted']} appearance-adapted, "
+                   f"held-out PSNR {_fmt(u.get('psnr_heldout'), '.2f')} dB, {_fmt(u.get('seconds'), '.0f')} s, "
+                   f"store +{_fmt(u.get('commit_mib'), '.2f')} MiB")
 
 
 @round_app.command("show")
@@ -280,6 +290,16 @@ def round_show(site: str = typer.Argument(...), round: int = typer.Argument(...,
         sp = summary.splat
         typer.echo(f"  splat: {sp.gaussians_before} → {sp.gaussians_after} Gaussians (+{sp.added} −{sp.removed} "
                    f"~{sp.modified}), {len(sp.regions)} changed region(s)")
+        for r in sp.regions[:10]:
+            typer.echo(f"    region at ({', '.join(f'{v:.2f}' for v in r.centroid)}): {r.n_gaussians} Gaussians "
+                       f"(+{r.added} −{r.removed} ~{r.modified})")
+    upd = m.get("update")
+    if upd:
+        typer.echo(f"  scene update: −{upd['removed']} +{upd['added']} Gaussians, {upd['adapted']} "
+                   f"appearance-adapted, {upd['reshaped']} reshaped; held-out {upd.get('heldout')}: PSNR "
+                   f"{_fmt(upd.get('psnr_heldout'), '.2f')} dB (before {_fmt(upd.get('psnr_heldout_before'), '.2f')})")
+    elif summary.status == "complete":
+        typer.echo("  scene update: not run (--no-update)")
     if summary.timings:
         typer.echo(f"  timings: {json.dumps(summary.timings, default=str)}")
 
@@ -288,10 +308,19 @@ def round_show(site: str = typer.Argument(...), round: int = typer.Argument(...,
 # history, retry, export
 # ---------------------------------------------------------------------------------------
 def print_history_table(rows: list[dict], echo=typer.echo) -> None:
-    echo(f"{'round':>5s} {'status':10s} {'frames':>6s} {'localised':>9s} {'F1':>6s} {'mIoU':>6s} {'tag':10s} completed")
+    echo(f"{'round':>5s} {'status':10s} {'frames':>6s} {'localised':>9s} {'F1':>6s} {'mIoU':>6s} {'removed':>7s} "
+         f"{'added':>6s} {'adapted':>7s} {'regions':>7s} {'tag':10s} completed")
     for r in rows:
+        upd = r.get("added") is not None
+        cnt = (lambda key: str(r[key]) if upd else "-")  # noqa: E731
         echo(f"{r['round']:>5d} {r['status']:10s} {r['frames']:>6d} {r['localised']:>9d} {_fmt(r['f1']):>6s} "
-             f"{_fmt(r['miou']):>6s} {r['tag'] or '-':10s} {r['completed'] or '-'}")
+             f"{_fmt(r['miou']):>6s} {cnt('removed'):>7s} {cnt('added'):>6s} {cnt('adapted'):>7s} "
+             f"{len(r.get('regions') or []) if upd else '-':>7} {r['tag'] or '-':10s} {r['completed'] or '-'}")
+    for r in rows:
+        for g in (r.get("regions") or [])[:5]:
+            lo, hi = g["box_min"], g["box_max"]
+            echo(f"  round {r['round']}: changed region {', '.join(f'{v:.2f}' for v in lo)} … "
+                 f"{', '.join(f'{v:.2f}' for v in hi)}: +{g['added']} −{g['removed']} ~{g['modified']} Gaussians")
 
 
 def history(site: str = typer.Argument(..., help="site id"), as_json: bool = typer.Option(False, "--json"),
