@@ -31,6 +31,7 @@ COMMAND_MODULES = [
     "flows.commands.synth",
     "flows.commands.pose",
     "flows.commands.detect",
+    "flows.commands.update",
     "flows.commands.campaign",
     "flows.commands.view",
 ]

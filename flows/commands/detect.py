@@ -31,6 +31,19 @@ def change_config(preset: str, sets: list[str] | None) -> ChangeConfig:
     return ChangeConfig.preset(preset, parse_assignments(sets))
 
 
+def suite_scenes(scene: list[Path] | None, suite: str, limit: int | None) -> list[Path]:
+    """The scenes of a bench: the `--scene` folders, else the suite's (the first `limit`)."""
+    if scene:
+        scenes = list(scene)
+    elif suite == "dev":
+        from oscd_core.synthetic import dev_suite
+
+        scenes = [Path(p) for p in dev_suite()]
+    else:
+        raise InputError(f"unknown suite {suite!r}; use 'dev' or --scene")
+    return scenes[:limit] if limit else scenes
+
+
 def print_table(scenes: list[dict], mean: dict) -> None:
     cols = ["online", "refined", "offline", "baselines.mv3dcd", "baselines.pairwise", "baselines.nearest"]
     head = f"{'scene':<24}" + "".join(f"{c.split('.')[-1]:>16}" for c in cols) + f"{'fps':>7}"
@@ -108,16 +121,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         cfg = change_config(preset, sets)   # a bad --set fails before any scene runs
         tpreset = train_preset or ("gpu" if preset == "gpu" else "cpu")
         train = train_config(tpreset, train_iters, init_scale)
-        if scene:
-            scenes = list(scene)
-        elif suite == "dev":
-            from oscd_core.synthetic import dev_suite
-
-            scenes = [Path(p) for p in dev_suite()]
-        else:
-            raise InputError(f"unknown suite {suite!r}; use 'dev' or --scene")
-        if limit:
-            scenes = scenes[:limit]
+        scenes = suite_scenes(scene, suite, limit)
         rows = []
         if resume and json_path.is_file():
             done = json.loads(json_path.read_text()).get("scenes", {})

@@ -1,0 +1,168 @@
+"""`oscd bench update` (`oscd_core.eval.update`; issue 11): parse the options, print the
+table, write the JSON.
+
+The reference of each scene comes from `--cache DIR/<scene>/reference.ply` (the detect
+bench's cache: `oscd bench detect --cache DIR` trains it there once); a scene without one
+gets it trained there first. `--set KEY=VALUE` (repeatable) overrides our update preset
+(e.g. `--set global_iterations=200 --set replay_weight=1.0`).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from oscd_core.config import apply_overrides, parse_assignments
+from oscd_core.errors import InputError
+
+log = logging.getLogger(__name__)
+
+COLS = ("psnr", "ssim", "lpips", "psnr_changed", "psnr_unchanged", "gaussians", "seconds")
+
+
+def _fmt(v, key: str) -> str:
+    if v is None:
+        return f"{'-':>10}"
+    if key == "gaussians":
+        return f"{int(v):>10d}"
+    if key in ("ssim", "lpips"):
+        return f"{v:>10.4f}"
+    return f"{v:>10.2f}"
+
+
+def print_table(doc: dict) -> None:
+    """Per scene and mean: one row per method, plus the fading check."""
+    head = f"{'scene':<24}{'method':<11}" + "".join(f"{c:>10}" for c in ("psnr", "ssim", "lpips", "psnr_in",
+                                                                       "psnr_out", "gaussians", "seconds"))
+    head += f"{'fading dB':>10}"
+    typer.echo(head)
+    typer.echo("-" * len(head))
+    for name, s in [*doc["scenes"].items(), ("mean", doc["mean"])]:
+        for m in ("reference", "scratch", "paper", "ours"):
+            if m not in s:
+                continue
+            fading = s.get("fading_db", {}).get(m)
+            typer.echo(f"{name:<24}{m:<11}" + "".join(_fmt(s[m].get(k), k) for k in COLS)
+                       + (f"{fading:>10.3f}" if fading is not None else f"{'-':>10}"))
+
+
+def _reference(scene: Path, cache: Path):
+    from oscd_core.change import SceneLayout
+    from oscd_core.gaussians import Gaussians
+    from oscd_core.recon.reference import build_reference
+
+    ply = cache / scene.name / "reference.ply"
+    if ply.is_file():
+        return Gaussians.load_ply(ply)
+    layout = SceneLayout.from_dir(scene)
+    ref, _ = build_reference(layout.reference_images, cache / scene.name, layout.reference_model)
+    return ref.gaussians
+
+
+def register(app: typer.Typer, bench_app: typer.Typer) -> None:
+    register_campaign(bench_app)
+
+    @bench_app.command("update")
+    def bench_update(
+        json_path: Path = typer.Option(..., "--json", help="where to write the results"),
+        suite: str = typer.Option("dev", "--suite", help="synthetic suite ('dev')"),
+        scene: Optional[list[Path]] = typer.Option(None, "--scene", help="scene folder(s) instead of the suite"),
+        limit: Optional[int] = typer.Option(None, "--limit", help="only the first N scenes of the suite"),
+        cache: Path = typer.Option(Path("out/bench_detect_cache"), "--cache",
+                                   help="per-scene reference cache (the detect bench's); scratch runs kept there"),
+        preset: str = typer.Option("cpu", "--preset", help="our update's preset: cpu or gpu"),
+        train_preset: str = typer.Option("cpu", "--train-preset", help="3DGS preset of the from-scratch baseline"),
+        sets: Optional[list[str]] = typer.Option(None, "--set", help="our update's setting KEY=VALUE (repeatable)"),
+        no_lpips: bool = typer.Option(False, "--no-lpips", help="skip LPIPS (VGG on CPU is slow)"),
+    ) -> None:
+        """Reference / from scratch / paper rules / ours on held-out frames: table + JSON."""
+        from flows.commands.detect import suite_scenes
+        from oscd_core.eval.update import benchmark_update_scene, mean_update_scores
+        from oscd_core.update import UpdateConfig
+
+        ours = apply_overrides(UpdateConfig.preset(preset), parse_assignments(sets))   # fails before any scene
+        scenes = suite_scenes(scene, suite, limit)
+        rows: dict[str, dict] = {}
+        settings = {"preset": preset, "train_preset": train_preset, "overrides": parse_assignments(sets),
+                    "lpips": not no_lpips}
+
+        def write() -> None:
+            json_path.parent.mkdir(parents=True, exist_ok=True)
+            doc = {"scenes": rows, "mean": mean_update_scores(rows), "settings": settings}
+            json_path.write_text(json.dumps(doc, indent=1, default=float))
+
+        for sc in scenes:
+            typer.echo(f"scene {sc.name} ...", err=True)
+            ref = _reference(sc, cache)
+            rows[sc.name] = benchmark_update_scene(sc, ref, train_preset, {"paper": "paper", "ours": ours},
+                                                   with_lpips=not no_lpips, cache_dir=cache / sc.name)
+            write()
+        if not scenes:
+            write()
+        print_table({"scenes": rows, "mean": mean_update_scores(rows)})
+
+
+def _survey_template(site_dir: Path, base: Path, site_id: str, train) -> Path:
+    """The site's reference survey in `base/surveyed` (once), copied per campaign."""
+    from flows import campaign
+
+    store = base / "surveyed"
+    if not (store / site_id).exists():
+        ref = site_dir / "reference_scene"
+        campaign.reference_survey(site_id, str(ref / "images"), str(store), colmap=str(ref / "sparse_gt"),
+                                  train=train)
+    return store
+
+
+def register_campaign(bench_app: typer.Typer) -> None:
+    @bench_app.command("campaign")
+    def bench_campaign(
+        json_path: Path = typer.Option(..., "--json", help="where to write the results"),
+        preset: str = typer.Option("tiny", "--preset", help="synthetic preset of the site (oscd synth --preset)"),
+        seed: int = typer.Option(0, "--seed"),
+        rounds: int = typer.Option(3, "--rounds", min=2, help="inspection rounds of the site"),
+        out: Path = typer.Option(Path("out/bench_campaign"), "--out", help="folder of the site and the stores"),
+        demo_preset: str = typer.Option("demo", "--settings", help="training / detection settings of a demo preset "
+                                                                     "(flows.demo.DEMO_PRESETS): demo or tiny"),
+        update_preset: str = typer.Option("cpu", "--update-preset", help="scene update preset"),
+    ) -> None:
+        """A multi-round campaign with and without the scene update: per round F1 and stale-change rate."""
+        import shutil
+
+        from flows.commands.campaign import prefect_env
+        from flows.demo import DEMO_PRESETS, run_rounds
+        from oscd_core.synthetic import cached_site
+
+        if demo_preset not in DEMO_PRESETS:
+            raise InputError(f"unknown settings {demo_preset!r}; choose one of {sorted(DEMO_PRESETS)}")
+        p = DEMO_PRESETS[demo_preset]
+        out = out.resolve()
+        site_id = "bench-site"
+        prefect_env(str(out / "surveyed"))
+        site_dir = cached_site(preset, seed, rounds=rounds, cache_dir=out / "site")
+        template = _survey_template(site_dir, out, site_id, p["train"])
+        doc: dict = {"site": str(site_dir), "preset": preset, "seed": seed, "rounds": rounds,
+                     "settings": demo_preset, "update_preset": update_preset, "campaigns": {}}
+        for name, update in (("update", True), ("no_update", False)):
+            store = out / name
+            if store.exists():
+                shutil.rmtree(store)
+            shutil.copytree(template, store, ignore=shutil.ignore_patterns(".locks", ".prefect"))
+            typer.echo(f"campaign {name} ...", err=True)
+            doc["campaigns"][name] = run_rounds(site_dir, store, site_id, p["change"], p["refine_steps"],
+                                                update=update, update_preset=update_preset,
+                                                echo=lambda m: typer.echo(m, err=True))
+            json_path.parent.mkdir(parents=True, exist_ok=True)
+            json_path.write_text(json.dumps(doc, indent=1, default=float))
+        typer.echo(f"{'campaign':<10}{'round':>6}{'F1':>8}{'stale %':>9}{'upd PSNR':>10}{'upd s':>8}{'+MiB':>8}")
+        for name, rows in doc["campaigns"].items():
+            for r in rows:
+                psnr = "-" if r["update_psnr"] is None else f"{r['update_psnr']:.2f}"
+                sec = "-" if r["update_s"] is None else f"{r['update_s']:.0f}"
+                f1 = "-" if r["f1"] is None else f"{r['f1']:.3f}"
+                typer.echo(f"{name:<10}{r['round']:>6}{f1:>8}{100 * r['stale_rate']:>9.2f}{psnr:>10}{sec:>8}"
+                           f"{r['store_growth_mib']:>8.2f}")
