@@ -180,14 +180,16 @@ def test_round_run_history_show_export(tmp_path, capsys):
     root = ch.round1_store(tmp_path / "store")
     images, gt = ch.round_dirs(2)
     code, out, err = oscd("round", "run", ch.SITE, "--store", str(root), "--images", str(images),
-                          "--refine-steps", str(ch.REFINE_STEPS), "--change", "cpu", capsys=capsys)
+                          "--refine-steps", str(ch.REFINE_STEPS), "--change", "cpu", "--no-update", capsys=capsys)
     # the default cpu preset may localise fewer tiny frames than the tests' settings: any outcome is a round
     assert code == 0, err
     assert f"site {ch.SITE}: round 2 committed (6 frames" in out and "F1" in out and "tag round-002" in out
+    assert "scene update" not in out
 
     code, out, _ = oscd("history", ch.SITE, "--store", str(root), capsys=capsys)
     assert code == 0 and "round" in out.splitlines()[1]
     assert [ln.split()[0] for ln in out.splitlines()[2:4]] == ["1", "2"]
+    assert "added" in out.splitlines()[1] and out.splitlines()[3].split()[6:9] == ["-", "-", "-"]   # --no-update
     code, out, _ = oscd("history", ch.SITE, "--json", "--store", str(root), capsys=capsys)
     doc = json.loads(out)
     assert [r["round"] for r in doc["rounds"]] == [1, 2] and doc["rounds"][0]["f1"] is not None
@@ -196,8 +198,11 @@ def test_round_run_history_show_export(tmp_path, capsys):
     code, out, _ = oscd("round", "show", ch.SITE, "1", "--json", "--store", str(root), capsys=capsys)
     shown = json.loads(out)
     assert shown["round"] == 1 and shown["frames"] == 6 and "f1" in shown["metrics"]
+    assert shown["stages"] == ["detect", "refine", "update"] and shown["metrics"]["update"]["added"] > 0
     code, out, _ = oscd("round", "show", ch.SITE, "1", "--store", str(root), capsys=capsys)
-    assert code == 0 and "inf_0000" in out
+    assert code == 0 and "inf_0000" in out and "scene update: −" in out and "held-out" in out
+    code, out, _ = oscd("round", "show", ch.SITE, "2", "--store", str(root), capsys=capsys)
+    assert "scene update: not run" in out
 
     ply = tmp_path / "scene.ply"
     code, out, _ = oscd("export", ch.SITE, "--round", "1", "--ply", str(ply), "--store", str(root), capsys=capsys)
@@ -205,7 +210,10 @@ def test_round_run_history_show_export(tmp_path, capsys):
     from oscd_core.gaussians import Gaussians
     from storage import CampaignStore
 
-    assert len(Gaussians.load_ply(ply)) == len(CampaignStore(root).site(ch.SITE).reference_splat(round=1))
+    site = CampaignStore(root).site(ch.SITE)
+    exported = Gaussians.load_ply(ply)
+    assert len(exported) == len(site.reference_splat(round=1)) != len(site.reference_splat(round=0))
+    assert set(exported.ids.tolist()) == set(site.reference_splat(round=1).ids.tolist())   # the site as round 1 left it
 
 
 def test_site_create_runs_the_survey_and_reuses_cached_stages(tmp_path, capsys):

@@ -41,11 +41,13 @@ def test_report_pages_and_images(report_dir):
     page = (report_dir / "round_001.html").read_text()
     srcs = re.findall(r'<img src="([^"]+)"', page)
     localised = int((report_dir / "localised.txt").read_text())
-    # 6 frames × (image, cue, online mask, refined mask, ground truth) + a render per localised frame
-    assert len(srcs) == 30 + localised
+    # 6 frames × (image, cue, online mask, refined mask, ground truth) + a render per localised frame,
+    # + the scene update's held-out frame: the real one and its render from the updated scene
+    assert len(srcs) == 30 + localised + 2
     assert all((report_dir / s).is_file() for s in srcs)
-    assert "<svg" in page and "F1" in page and "Timings" in page
+    assert "<svg" in page and "F1" in page and "Timings" in page and "Scene update" in page
     assert sum("_render.png" in s for s in srcs) == localised
+    assert sum("_heldout_" in s for s in srcs) == 2 and "held-out frame" in page
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="headless check needs Debian `chromium` (apt-get install -y chromium)")
