@@ -129,6 +129,7 @@ def register_campaign(bench_app: typer.Typer) -> None:
         demo_preset: str = typer.Option("demo", "--settings", help="training / detection settings of a demo preset "
                                                                      "(flows.demo.DEMO_PRESETS): demo or tiny"),
         update_preset: str = typer.Option("cpu", "--update-preset", help="scene update preset"),
+        mode: str = typer.Option("both", "--mode", help="both | update | no-update: which campaigns to run"),
     ) -> None:
         """A multi-round campaign with and without the scene update: per round F1 and stale-change rate."""
         import shutil
@@ -137,6 +138,10 @@ def register_campaign(bench_app: typer.Typer) -> None:
         from flows.demo import DEMO_PRESETS, run_rounds
         from oscd_core.synthetic import cached_site
 
+        modes = {"both": (("update", True), ("no_update", False)), "update": (("update", True),),
+                 "no-update": (("no_update", False),)}
+        if mode not in modes:
+            raise InputError(f"unknown --mode {mode!r}; choose one of {sorted(modes)}")
         if demo_preset not in DEMO_PRESETS:
             raise InputError(f"unknown settings {demo_preset!r}; choose one of {sorted(DEMO_PRESETS)}")
         p = DEMO_PRESETS[demo_preset]
@@ -147,7 +152,7 @@ def register_campaign(bench_app: typer.Typer) -> None:
         template = _survey_template(site_dir, out, site_id, p["train"])
         doc: dict = {"site": str(site_dir), "preset": preset, "seed": seed, "rounds": rounds,
                      "settings": demo_preset, "update_preset": update_preset, "campaigns": {}}
-        for name, update in (("update", True), ("no_update", False)):
+        for name, update in modes[mode]:
             store = out / name
             if store.exists():
                 shutil.rmtree(store)
