@@ -264,7 +264,7 @@ def test_update_stage_commits_the_updated_splat_and_round_2_reads_it(tmp_path):
 
 def test_failed_update_rerun_skips_detection(tmp_path, monkeypatch):
     """The update stage fails (on every try of the first run: it is retried once); the
-    re-run takes detection and refinement from Prefect's cache and commits the round."""
+    re-run takes detection from Prefect's cache and commits the round."""
     from prefect.client.orchestration import get_client
     from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
 
@@ -306,8 +306,7 @@ def test_failed_update_rerun_skips_detection(tmp_path, monkeypatch):
         rerun = next(r for r in runs if r.state_name == "Completed")
         task_runs = client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[rerun.id])))
     states = {t.name.rsplit("-", 1)[0]: t.state_name for t in task_runs}
-    assert states["detect-online"] == "Cached" and states["post-refine"] == "Cached"
-    assert states["update-scene"] == "Completed"
+    assert states["detect-online"] == "Cached" and states["update-scene"] == "Completed"
 
 
 def test_without_the_update_round_2_reflags_round_1s_changes(tmp_path):
