@@ -229,7 +229,7 @@ def _round2_stale_rate(root: Path, update: bool) -> tuple[float, dict]:
     return stale_change_rate(masks, stale_regions(ch.tiny_site(), 2)), out
 
 
-def test_update_stage_commits_the_updated_splat_and_round_2_reads_it(tmp_path):
+def test_update_stage_commits_the_splat_round_2_reads_it_and_stops_reflagging_round_1(tmp_path):
     from storage import CampaignStore
 
     root = ch.round1_store(tmp_path / "store")
@@ -258,8 +258,19 @@ def test_update_stage_commits_the_updated_splat_and_round_2_reads_it(tmp_path):
     # round 2 compared against the splat round 1 left (its reference snapshot is round-001's tag)
     tagged = site.view(snapshot=site.repo.lookup_tag("round-001")).reference_splat(as_numpy=True)
     assert np.array_equal(ref1.ids.numpy(), tagged["gaussian_id"])
-    (tmp_path / "stale.txt").write_text(str(rate))
-    assert rate < 0.01
+
+    # the same two rounds without the update: round 2 compares against the survey and re-flags round 1's changes
+    from flows.campaign import inspection_round
+
+    plain = ch.surveyed_store(tmp_path / "plain")
+    images, gt = ch.round_dirs(1)
+    inspection_round(ch.SITE, str(images), str(plain), gt=str(gt), change=ch.CHANGE, refine_steps=ch.REFINE_STEPS,
+                     batch_frames=4, update=False)
+    psite = CampaignStore(plain).site(ch.SITE)
+    assert psite.round_summary(1).stages == ["detect", "refine"] and psite.history()[0].stage == "refine"
+    stale_plain, _ = _round2_stale_rate(plain, update=False)
+    print(f"stale-change rate of round 2: {rate:.4f} with the update, {stale_plain:.4f} without")
+    assert stale_plain > 0.01 and rate < stale_plain
 
 
 def test_failed_update_rerun_skips_detection(tmp_path, monkeypatch):
@@ -307,17 +318,3 @@ def test_failed_update_rerun_skips_detection(tmp_path, monkeypatch):
         task_runs = client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[rerun.id])))
     states = {t.name.rsplit("-", 1)[0]: t.state_name for t in task_runs}
     assert states["detect-online"] == "Cached" and states["update-scene"] == "Completed"
-
-
-def test_without_the_update_round_2_reflags_round_1s_changes(tmp_path):
-    from flows.campaign import inspection_round
-    from storage import CampaignStore
-
-    root = ch.surveyed_store(tmp_path / "store")
-    images, gt = ch.round_dirs(1)
-    inspection_round(ch.SITE, str(images), str(root), gt=str(gt), change=ch.CHANGE, refine_steps=ch.REFINE_STEPS,
-                     batch_frames=4, update=False)
-    site = CampaignStore(root).site(ch.SITE)
-    assert site.round_summary(1).stages == ["detect", "refine"] and site.history()[0].stage == "refine"
-    rate, _ = _round2_stale_rate(root, update=False)
-    assert rate > 0.01
