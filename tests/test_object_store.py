@@ -287,7 +287,7 @@ def test_round_history_export_and_bytes_on_s3(s3, surveyed, tmp_path, capsys):
     assert code == 0, err
     hist = json.loads(out)
     assert [r["tag"] for r in hist["rounds"]] == ["round-001"]
-    assert hist["commits"][0]["stage"] == "refine" and "round-001" in hist["commits"][0]["tags"]
+    assert hist["commits"][0]["stage"] == "update" and "round-001" in hist["commits"][0]["tags"]
     code, out, err = oscd("site", "list", "--store", ROOT, capsys=capsys)
     assert code == 0 and out.split()[0] == ch.SITE, err
     for r in (0, 1):
