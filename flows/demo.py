@@ -29,12 +29,17 @@ DEMO_PRESETS: dict[str, dict[str, Any]] = {
              "train": {"preset": "test", "iterations": 400, "max_side": 96, "sh_degree": 0,
                        "densify_from": 100, "densify_until": 300, "densify_every": 50,
                        "max_gaussians": 20000},
-             "change": {"preset": "cpu", "pose": {"min_inliers": 20}}, "refine_steps": 300},
+             "change": {"preset": "cpu", "pose": {"min_inliers": 20}}, "refine_steps": 300,
+             # the scene update at the scale of a 160x120 site: fewer seeds and new Gaussians
+             "update": {"preset": "cpu", "max_new_points": 1500, "selective_max_gaussians": 4000,
+                        "selective_iterations": 200, "global_iterations": 60}},
     # the smallest: for tests of the demo command itself
     "tiny": {"synth": "tiny", "capture": {},
              "train": {"preset": "test", "iterations": 150, "max_side": 96, "densify_from": 50,
                        "densify_until": 120, "densify_every": 50, "max_gaussians": 5000},
-             "change": {"preset": "cpu", "pose": {"min_inliers": 15}}, "refine_steps": 50},
+             "change": {"preset": "cpu", "pose": {"min_inliers": 15}}, "refine_steps": 50,
+             "update": {"preset": "cpu", "max_new_points": 500, "selective_max_gaussians": 1500,
+                        "selective_iterations": 60, "global_iterations": 20}},
 }
 
 
@@ -131,8 +136,8 @@ def run_demo(out: str | Path, preset: str = "demo", seed: int = 0, echo: Callabl
     echo(f"[demo]     {survey['gaussians']} Gaussians, PSNR train {survey['psnr_train']:.2f} dB, "
          f"held-out {survey['psnr_heldout'] or float('nan'):.2f} dB ({time.perf_counter() - t:.0f} s)")
 
-    rounds = run_rounds(site_dir, store, SITE_ID, p["change"], p["refine_steps"], update=update, echo=echo,
-                        prefix="[demo] ", total=5)
+    rounds = run_rounds(site_dir, store, SITE_ID, p["change"], p["refine_steps"], update=update,
+                        update_preset=p["update"], echo=echo, prefix="[demo] ", total=5)
     echo("[demo] 5/5 history and report")
     from flows.commands.campaign import print_history_table
     from flows.report import history_rows
