@@ -41,8 +41,38 @@ def test_bench_detect_writes_the_documented_json(tmp_path):
         assert set(block["flagged_fraction"]) == {"online", "refined"}
         assert all(0.0 <= v <= 1.0 for v in block["flagged_fraction"].values())
     assert scene["localised"] >= scene["frames"] - 1 and data["fps"] > 0
+    # the per-frame budget: peak RSS and the bytes of a kept view (cue + W + Wᵀ)
+    assert data["memory"]["peak_rss_bytes"] > 0 and data["memory"]["bytes_per_view"] > 0
+    assert scene["memory"]["views"] == scene["localised"] and scene["memory"]["nnz_per_view"] > 0
     # the sparse and the autograd fusion paths ran the same steps with the same losses
     assert scene["fusion_ms_per_step"]["max_loss_diff"] < 1e-3 and data["fusion_speedup"] > 1
     assert data["settings"]["n_scenes"] == 1
     assert data["settings"]["change_config"]["cues"]["pixel_floor"] == 0.3     # the resolved preset is recorded
     assert "mIoU / F1 per method" in res.output and "sweep n_iter" in res.output
+
+
+@pytest.mark.slow
+def test_bench_detect_long_round(tmp_path):
+    """`--long N`: the tiny site's round, then N frames along its path with the same changes
+    (generated), views spilled beyond `fusion.hot_views`: RSS, first/last FPS, F1 of both."""
+    from oscd_core.synthetic import cached_site, load_manifest
+
+    site = cached_site("tiny", 1)
+    out = tmp_path / "long.json"
+    res = CliRunner().invoke(app, ["bench", "detect", "--scene", str(site), "--json", str(out), "--long", "9",
+                                   "--window", "3", "--cache", str(tmp_path / "cache"), "--train-preset", "test",
+                                   "--train-iters", "120", "--refine-steps", "20", "--set", "fusion.hot_views=2",
+                                   "--set", "fusion.n_iter=4"])
+    assert res.exit_code == 0, res.output
+    r = json.loads(out.read_text())["scenes"][site.name]
+    long_site = tmp_path / "cache" / "long" / f"{site.name}_n9"
+    m, m0 = load_manifest(long_site), load_manifest(site)
+    assert len(m["rounds"][0]["views"]) == 9 and m["inference_views"] == 9
+    assert [c["object_id"] for c in m["changes"]] == [c["object_id"] for c in m0["changes"]]
+    assert r["short"]["frames"] == len(m0["rounds"][0]["views"]) and r["long"]["frames"] == 9
+    lg = r["long"]
+    assert lg["fps_first"] > 0 and lg["fps_last"] > 0 and r["peak_rss_bytes"] > 0
+    assert lg["memory"]["hot_views"] <= 2 and lg["memory"]["spilled_bytes"] > 0
+    assert lg["memory"]["bytes_per_view"] > 0 and set(lg["breakdown_ms"]) == MODULES
+    assert all(_scores_ok(lg[k]) and _scores_ok(r["short"][k]) for k in ("online", "refined"))
+    assert "peak RSS" in res.output

@@ -473,3 +473,82 @@ def test_detector_keeps_frame_images_and_renders_only_when_asked(wall_state):
     assert set(keeping.images) == set(keeping.renders) == set(keeping.cues) == {"f0", "f1", "f2"}
     assert keeping.renders["f0"].shape == (H, W, 3)
 
+
+
+# ---------------------------------------------------------------------------------------
+# rounds of any length: views spilled to a scratch folder (oscd_core.change.spill)
+# ---------------------------------------------------------------------------------------
+def _long_round(g, cams, n=12):
+    """n frames cycling over the three cameras with random images (a round longer than the LRU)."""
+    rng = np.random.default_rng(3)
+    frames = [Frame(rng.random((H, W, 3)).astype(np.float32), cams[i % 3], f"f{i:02d}") for i in range(n)]
+    return frames, {f.name: cams[i % 3] for i, f in enumerate(frames)}
+
+
+def _run(g, frames, poses, hot, scratch):
+    cfg = ChangeConfig.preset("cpu", {"cues.feature": "none", "fusion.n_iter": 5, "fusion.hot_views": hot,
+                                      "fusion.scratch_dir": str(scratch)})
+    det = OnlineDetector(g, None, cfg)
+    online = {r.name: r.mask for r in detect_online(g, None, frames, cfg, detector=det, poses=poses, progress=False)}
+    return det, online
+
+
+def test_spilled_views_give_the_same_masks_as_in_ram(wall_state, tmp_path):
+    g, cams, _ = wall_state
+    frames, poses = _long_round(g, cams)
+    ram, online_ram = _run(g, frames, poses, 0, tmp_path)
+    assert ram.state.cache.folder is None and not any(tmp_path.iterdir())       # 0: nothing spilled
+    spill, online_spill = _run(g, frames, poses, 2, tmp_path)
+    cache = spill.state.cache
+    assert cache.folder is not None and cache.n_hot <= 2 and cache.stats["spilled"] >= len(frames) - 2
+    assert cache.stats["loads"] > 0
+    assert sum(v.hot for v in spill.state.views) <= 2
+    for n in online_ram:
+        assert np.array_equal(online_ram[n], online_spill[n]), n
+    assert any(m.any() for m in online_ram.values())
+    assert torch.equal(ram.state.d, spill.state.d)
+    r_ram, r_spill = ram.refine(40), spill.refine(40)
+    assert all(np.array_equal(r_ram[n], r_spill[n]) for n in r_ram)
+    assert cache.n_hot <= 2
+
+
+def test_spilled_state_pickles_by_reference_and_continues(wall_state, tmp_path):
+    g, cams, _ = wall_state
+    frames, poses = _long_round(g, cams)
+    ram, _ = _run(g, frames, poses, 0, tmp_path)
+    spill, _ = _run(g, frames, poses, 3, tmp_path)
+    blob, inline = pickle.dumps(spill.state), pickle.dumps(ram.state)
+    per_view = spill.state.views[0]._nbytes
+    assert len(blob) < len(inline) - (len(frames) - 1) * per_view     # the arrays stay on disk
+    st = pickle.loads(blob)
+    assert not any(v.hot for v in st.views)
+    a, b = ram.state.fork(), st.fork()
+    fusion.optimise(a, 30)
+    fusion.optimise(b, 30)
+    assert torch.equal(a.d, b.d)
+    assert all(np.array_equal(x, y) for x, y in zip(a.masks().values(), b.masks().values()))
+    # the folder is kept for the pickle; once it is gone, a clear error (re-run the online stage)
+    folder = spill.state.cache.folder
+    del spill, st, a, b
+    import gc
+    import shutil
+
+    gc.collect()
+    assert folder.is_dir()
+    st = pickle.loads(blob)
+    shutil.rmtree(folder)
+    from oscd_core.change.spill import ScratchError
+
+    with pytest.raises(ScratchError, match="re-run the online stage"):
+        st.masks()
+
+
+def test_unwritable_scratch_folder_is_a_clear_error(wall_state, tmp_path):
+    from oscd_core.change.spill import ScratchError
+
+    g, cams, _ = wall_state
+    frames, poses = _long_round(g, cams, 4)
+    blocker = tmp_path / "not_a_folder"
+    blocker.write_text("x")
+    with pytest.raises(ScratchError, match="fusion.scratch_dir"):
+        _run(g, frames, poses, 1, blocker)

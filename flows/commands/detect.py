@@ -19,7 +19,7 @@ import typer
 from oscd_core.change import ChangeConfig
 from oscd_core.config import parse_assignments
 from oscd_core.errors import InputError
-from oscd_core.eval.detect import bench_document, bench_scene, bench_summary, detect_scene, train_config
+from oscd_core.eval.detect import bench_document, bench_long, bench_scene, bench_summary, detect_scene, train_config
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +71,26 @@ def print_table(scenes: list[dict], mean: dict) -> None:
     typer.echo("sweep n_iter: " + ", ".join(f"{n}: F1 {v['f1']:.3f} @ {v['fps']:.2f} fps" for n, v in mean["sweep"].items()))
 
 
+def _bench_long(json_path: Path, scenes: list[Path], cache: Path, cfg: ChangeConfig, train, n: int,
+                refine_steps: int, window: int, settings: dict) -> None:
+    """`oscd bench detect --long N`: one long round per scene, a line each, the JSON."""
+    rows = []
+    for sc in scenes:
+        typer.echo(f"scene {sc.name}: {n}-frame round ...", err=True)
+        r = bench_long(sc, cache, cfg, train, n, refine_steps, window)
+        rows.append(r)
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps({"scenes": {x["scene"]: x for x in rows}, "settings": settings},
+                                        indent=1, default=float))
+        s, lg = r["short"], r["long"]
+        typer.echo(f"{sc.name}: {s['frames']} frames F1 online {s['online']['f1']:.3f} refined "
+                   f"{s['refined']['f1']:.3f} | {lg['frames']} frames F1 online {lg['online']['f1']:.3f} refined "
+                   f"{lg['refined']['f1']:.3f}; FPS first {lg['fps_first']:.2f} last {lg['fps_last']:.2f} "
+                   f"({r['fps_last_over_first']:.2f}x); peak RSS {r['peak_rss_bytes'] / 1e9:.2f} GB; "
+                   f"{lg['memory']['bytes_per_view'] / 1e6:.1f} MB per view, "
+                   f"{lg['memory']['hot_views']} in RAM, {lg['memory']['spilled_bytes'] / 1e9:.1f} GB spilled")
+
+
 def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     @app.command("detect")
     def detect_cmd(
@@ -116,12 +136,22 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         train_iters: Optional[int] = typer.Option(None, "--train-iters", help="shorter 3DGS schedule (iterations)"),
         init_scale: Optional[float] = typer.Option(None, "--init-scale", help="initial Gaussian size factor"),
         resume: bool = typer.Option(False, "--resume", help="keep the scenes already in --json, run the others"),
+        long: Optional[int] = typer.Option(None, "--long", help="instead: a round of N frames along each scene's "
+                                           "path (generated, cached under --cache/long), peak RSS, FPS of the "
+                                           "first/last 100 frames and F1 vs the scene's 25-frame round"),
+        window: int = typer.Option(100, "--window", help="--long: frames of the first/last FPS windows"),
     ) -> None:
         """Online / refined / offline / baselines on the dev suite: table + JSON."""
         cfg = change_config(preset, sets)   # a bad --set fails before any scene runs
         tpreset = train_preset or ("gpu" if preset == "gpu" else "cpu")
         train = train_config(tpreset, train_iters, init_scale)
         scenes = suite_scenes(scene, suite, limit)
+        if long:
+            _bench_long(json_path, scenes, cache, cfg, train, long, refine_steps, window,
+                        {"preset": preset, "train_preset": tpreset, "refine_steps": refine_steps, "long": long,
+                         "window": window,
+                         "overrides": parse_assignments(sets), "change_config": cfg.model_dump(mode="json")})
+            return
         rows = []
         if resume and json_path.is_file():
             done = json.loads(json_path.read_text()).get("scenes", {})

@@ -94,6 +94,11 @@ class FusionConfig(BaseModel):
     path: Literal["sparse", "autograd"] = Field("sparse", description="sparse blending weights or the rasteriser")
     min_weight: float = Field(1e-3, description="blending weights below this are dropped from W_view")
     seed: int = 0
+    hot_views: int = Field(32, ge=0, description="views whose cue and sparse weights stay in RAM (least recently "
+                           "used out first); the others are spilled to a scratch folder and read back when drawn, "
+                           "so a round's memory does not grow with its length (0: all in RAM)")
+    scratch_dir: str | None = Field(None, description="where the per-round scratch folders of spilled views go "
+                                    "(None: $OSCD_SCRATCH, else the system temporary folder)")
 
 
 class BaselineConfig(BaseModel):

@@ -108,11 +108,35 @@ def sample_online_view(state: ChangeState, k: int | None = None) -> int:
 
 
 def fuse_frame(state: ChangeState, n_iter: int | None = None, path: str | None = None,
-               backend: str = "torch") -> list[float]:
-    """The online fusion of the newest view: n_iter steps with the 1/3 bias to it."""
+               backend: str = "torch", prefetch: bool = True) -> list[float]:
+    """The online fusion of the newest view: n_iter steps with the 1/3 bias to it.
+
+    The n draws come first (the same RNG calls in the same order as drawing one per step:
+    no step uses the RNG); with a spilling `ViewCache` and `prefetch`, the spilled views
+    that the next frame's steps will draw are then read in the background."""
     n = state.config.n_iter if n_iter is None else n_iter
     k = len(state.views) - 1
-    return [fusion_step(state, sample_online_view(state, k), path, backend) for _ in range(n)]
+    idx = [sample_online_view(state, k) for _ in range(n)]
+    cache = state.cache
+    if cache is not None and cache.folder is not None:
+        cache.prefetch([state.views[i] for i in idx])
+    losses = [fusion_step(state, i, path, backend) for i in idx]
+    if prefetch and cache is not None and cache.folder is not None:
+        ahead = _peek_online_draws(state, k + 1, n)
+        cache.prefetch([state.views[i] for i in ahead if i <= k])
+    return losses
+
+
+def _peek_online_draws(state: ChangeState, k: int, n: int) -> list[int]:
+    """The views that `fuse_frame` will draw for frame k (RNG copied, state unchanged)."""
+    import copy
+
+    saved = state.rng
+    state.rng = copy.deepcopy(saved)
+    try:
+        return [sample_online_view(state, k) for _ in range(n)]
+    finally:
+        state.rng = saved
 
 
 def optimise(state: ChangeState, steps: int, path: str | None = None, backend: str = "torch",
@@ -121,9 +145,26 @@ def optimise(state: ChangeState, steps: int, path: str | None = None, backend: s
     if not state.views or steps <= 0:
         return []
     losses = []
-    it = range(steps)
-    if progress:
-        it = tqdm(it, desc=progress, unit="step", leave=False, disable=None)
-    for _ in it:
-        losses.append(fusion_step(state, int(state.rng.integers(0, len(state.views))), path, backend))
+    bar = tqdm(total=steps, desc=progress, unit="step", leave=False, disable=None if progress else True)
+    cache = state.cache
+    window = 8 if cache is None or cache.capacity <= 0 else max(1, cache.capacity // 4)
+    spilling = cache is not None and cache.folder is not None
+
+    def draw(n: int) -> list[int]:
+        return [int(state.rng.integers(0, len(state.views))) for _ in range(n)]
+
+    # the draws run a window ahead of the steps (the same RNG calls in the same order: no step
+    # uses the RNG), so the spilled views of this window and the next are read meanwhile
+    idx = draw(min(window, steps))
+    drawn = len(idx)
+    while idx:
+        nxt = draw(min(window, steps - drawn))
+        drawn += len(nxt)
+        if spilling:
+            cache.prefetch([state.views[i] for i in idx + nxt])
+        for i in idx:
+            losses.append(fusion_step(state, i, path, backend))
+        bar.update(len(idx))
+        idx = nxt
+    bar.close()
     return losses

@@ -204,7 +204,7 @@ class OnlineDetector:
         view.cue = cues.combined.reshape(-1).float().contiguous()
         t2 = time.perf_counter()
         # 4. fusion
-        self.state.views.append(view)
+        self.state.add_view(view)
         fuse_frame(self.state, cfg.fusion.n_iter if n_iter is None else n_iter)
         t3 = time.perf_counter()
         # 5. mask
@@ -279,7 +279,7 @@ def replay_online(geometry: Gaussians, views: list[ChangeView], config: ChangeCo
     masks = {}
     t0 = time.perf_counter()
     for v in views:
-        st.views.append(v)
+        st.add_view(v)
         fuse_frame(st, n_iter)
         masks[v.name] = st.mask(len(st.views) - 1, rule)
     return masks, time.perf_counter() - t0, st

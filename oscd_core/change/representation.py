@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -21,6 +22,7 @@ from ..camera import Camera
 from ..gaussians import Gaussians
 from ..render import BlendWeights
 from .config import FusionConfig
+from .spill import ARRAYS, ViewCache
 
 
 def frozen_geometry(gaussians: Gaussians) -> Gaussians:
@@ -61,6 +63,21 @@ class ChangeView:
     n_gaussians: int
     _W: torch.Tensor | None = field(default=None, repr=False, compare=False)
     _WT: torch.Tensor | None = field(default=None, repr=False, compare=False)
+    # spilling (`spill.ViewCache`): the cache that holds the view, its key, its file once spilled
+    _cache: Any = field(default=None, repr=False, compare=False)
+    _key: int = field(default=-1, repr=False, compare=False)
+    _nbytes: int = field(default=0, repr=False, compare=False)
+    _file: str | None = field(default=None, repr=False, compare=False)
+    _layout: list | None = field(default=None, repr=False, compare=False)
+    _file_bytes: int = field(default=0, repr=False, compare=False)
+
+    def __getattr__(self, name: str):
+        # only called when normal lookup fails: the arrays of a spilled view are read back
+        d = self.__dict__
+        if name in ARRAYS and d.get("_file") is not None and d.get("_cache") is not None:
+            d["_cache"].load(self)
+            return d[name]
+        raise AttributeError(f"{type(self).__name__!s} has no attribute {name!r}")
 
     @property
     def height(self) -> int:
@@ -76,7 +93,14 @@ class ChangeView:
 
     @property
     def nnz(self) -> int:
+        if self._layout is not None:
+            return next(n for name, _, n, _ in self._layout if name == "val")
         return int(self.val.shape[0])
+
+    @property
+    def hot(self) -> bool:
+        """True when the view's arrays are in RAM (not spilled, or read back)."""
+        return "val" in self.__dict__
 
     @classmethod
     def from_weights(cls, name: str, camera: Camera, cue: torch.Tensor, bw: BlendWeights) -> "ChangeView":
@@ -102,7 +126,13 @@ class ChangeView:
                    t(crow_t).int(), t(col_t), t(val_t), csr.n_gaussians)
 
     def matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(W, Wᵀ) as torch sparse CSR tensors (built once, not pickled)."""
+        """(W, Wᵀ) as torch sparse CSR tensors (built once, not pickled). Marks the view as
+        used in its `ViewCache` (read back first when it was spilled)."""
+        if self._cache is not None:
+            if not self.hot:
+                self._cache.load(self)
+            else:
+                self._cache.touch(self)
         if self._W is None:
             P, N = self.n_pixels, self.n_gaussians
             warnings.filterwarnings("ignore", message="Sparse (CSR tensor support|invariant checks)")
@@ -116,9 +146,18 @@ class ChangeView:
         return torch.mv(W, values)
 
     def __getstate__(self):
+        cache = self._cache
+        if cache is not None and cache.folder is not None and self._file is None and self.hot:
+            cache._write(self)            # a spilled round pickles its views by reference
         s = dict(self.__dict__)
         s["_W"] = s["_WT"] = None
+        if s.get("_file") is not None:
+            for a in ARRAYS:
+                s.pop(a, None)
         return s
+
+    def __setstate__(self, s):
+        self.__dict__.update(s)
 
 
 @dataclass
@@ -134,6 +173,7 @@ class ChangeState:
     step: int = 0
     views: list[ChangeView] = field(default_factory=list)
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
+    cache: ViewCache | None = None    # the hot views in RAM, the others spilled (`spill`)
 
     @classmethod
     def create(cls, gaussians: Gaussians, config: FusionConfig | None = None) -> "ChangeState":
@@ -141,7 +181,16 @@ class ChangeState:
         geo = frozen_geometry(gaussians)
         n = len(geo)
         z = lambda: torch.zeros(n, dtype=torch.float32)  # noqa: E731
-        return cls(geo, cfg, z(), z(), z(), 0, [], np.random.default_rng(cfg.seed))
+        return cls(geo, cfg, z(), z(), z(), 0, [], np.random.default_rng(cfg.seed),
+                   ViewCache(cfg.hot_views, cfg.scratch_dir))
+
+    def add_view(self, view: ChangeView) -> None:
+        """Append a view; a new one joins this state's `ViewCache` (spilled when it grows cold)."""
+        if view._cache is None:
+            if self.cache is None:
+                self.cache = ViewCache(self.config.hot_views, self.config.scratch_dir)
+            self.cache.register(view)
+        self.views.append(view)
 
     def __len__(self) -> int:
         return len(self.views)
@@ -178,7 +227,7 @@ class ChangeState:
         import copy
 
         return ChangeState(self.geometry, self.config.model_copy(), self.d.clone(), self.exp_avg.clone(),
-                           self.exp_avg_sq.clone(), self.step, list(self.views), copy.deepcopy(self.rng))
+                           self.exp_avg_sq.clone(), self.step, list(self.views), copy.deepcopy(self.rng), self.cache)
 
     def reset(self) -> None:
         """Forget the optimisation (d and Adam moments to zero); keep the views."""

@@ -182,6 +182,7 @@ def bench_scene(scene: str | Path, cache: str | Path, config: ChangeConfig, trai
                            "n_gaussians": len(ref.gaussians), "reference": ref.info, "fps": len(results) / wall,
                            "breakdown_ms": timing_summary([r.timings_ms for r in ok], MODULES)}
     out["online"] = scores(online, gt)
+    out["memory"] = memory_figures(det)
     state0 = det.state.fork()
     t0 = time.perf_counter()
     refined = det.refine(refine_steps)
@@ -222,6 +223,141 @@ def bench_scene(scene: str | Path, cache: str | Path, config: ChangeConfig, trai
     return out
 
 
+def peak_rss_bytes() -> int:
+    """The process's peak resident set so far (VmHWM), in bytes."""
+    import resource
+
+    return int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss) * 1024
+
+
+def rss_bytes() -> int:
+    """The process's resident set now, in bytes."""
+    import os
+
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+
+
+def memory_figures(det: OnlineDetector) -> dict:
+    """The per-frame memory budget of a detector after a round: peak RSS, bytes per kept
+    view (cue + W + Wᵀ: in RAM while hot, on the scratch disk once spilled), the views in
+    RAM and on disk, and what `keep_views` adds per frame."""
+    views = det.state.views
+    cache = det.state.cache
+    per_view = [v._nbytes for v in views if v._nbytes] or [0]
+    hot = sum(v.hot for v in views)
+    kept = 0
+    if det.keep_views and det.images:
+        n0 = next(iter(det.images))
+        c = det.cues[n0]
+        kept = det.images[n0].nbytes + det.renders[n0].nbytes + sum(
+            t.numel() * t.element_size() for t in (c.pixel, c.feature, c.combined, c.ssim) if t is not None)
+    return {"peak_rss_bytes": peak_rss_bytes(), "rss_bytes": rss_bytes(), "views": len(views),
+            "bytes_per_view": float(np.mean(per_view)), "nnz_per_view": float(np.mean([v.nnz for v in views] or [0])),
+            "hot_views": hot, "hot_views_limit": det.config.fusion.hot_views,
+            "views_in_ram_bytes": int(sum(v._nbytes for v in views if v.hot)),
+            "spilled_bytes": int(cache.stats["bytes_written"]) if cache is not None else 0,
+            "spill": dict(cache.stats) if cache is not None else {}, "keep_views_bytes_per_frame": int(kept)}
+
+
+def _generate_long_site(preset: str, seed: int, out: Path, n: int) -> None:
+    from ..synthetic import generate_site
+
+    generate_site(preset, seed, out, inference_views=n)
+
+
+def long_site(scene: str | Path, n: int, root: str | Path) -> Path:
+    """The long-round variant of a synthetic scene (same preset and seed, its inspection path
+    captured with `n` views, same changes) under `root/long/`, generated when missing, in a
+    child process (so that the generator's memory is not in the benchmark's peak RSS)."""
+    import multiprocessing
+
+    from ..synthetic import load_manifest
+    from ..synthetic.generate import GENERATOR_VERSION
+
+    m = load_manifest(scene)
+    path = Path(root) / "long" / f"{Path(scene).name}_n{n}"
+    try:
+        lm = load_manifest(path)
+        ok = (lm.get("inference_views") == n and lm.get("seed") == m["seed"] and lm.get("preset") == m["preset"]
+              and lm.get("generator_version") == GENERATOR_VERSION)
+    except (InputError, ValueError, OSError):
+        ok = False
+    if not ok:
+        log.info("generating the %d-view round of %s in %s", n, Path(scene).name, path)
+        proc = multiprocessing.get_context("spawn").Process(target=_generate_long_site,
+                                                           args=(m["preset"], int(m["seed"]), path, n))
+        proc.start()
+        proc.join()
+        if proc.exitcode != 0:
+            raise InputError(f"generating the {n}-view round of {scene} failed (exit code {proc.exitcode})")
+    return path
+
+
+def _run_round(det: OnlineDetector, frames, every: int = 10) -> tuple[list[FrameResult], list[float], list[int]]:
+    """det.process over `frames` (read lazily; the read is not timed): results, seconds per
+    frame, RSS sampled every `every` frames."""
+    results, secs, rss = [], [], []
+    for i, f in enumerate(frames):
+        t0 = time.perf_counter()
+        results.append(det.process(f))
+        secs.append(time.perf_counter() - t0)
+        if i % every == 0:
+            rss.append(rss_bytes())
+    return results, secs, rss
+
+
+def bench_long(scene: str | Path, cache: str | Path, config: ChangeConfig, train: TrainConfig, n: int,
+               refine_steps: int = 3000, window: int = 100) -> dict:
+    """`oscd bench detect --long N` (issue 13): the scene's 25-frame round, then a round of
+    `n` frames along the same path with the same changes (synthetic tool, `long_site`),
+    with the same reference and detector settings: peak RSS, FPS over the first and last
+    `window` frames, F1 online and refined, vs the short round's figures."""
+    scene = Path(scene)
+    long_path = long_site(scene, n, cache)
+    layout = SceneLayout.from_dir(scene, use_gt_poses=True)
+    ref, index = build_reference(layout.reference_images, Path(cache) / scene.name, layout.reference_model,
+                                 train=train, pose=config.pose)
+    out: dict[str, Any] = {"scene": scene.name, "long_site": str(long_path), "frames": n, "window": window,
+                           "n_gaussians": len(ref.gaussians), "hot_views": config.fusion.hot_views}
+    for key, site in (("short", scene), ("long", long_path)):
+        lay = SceneLayout.from_dir(site, use_gt_poses=True)
+        intr = inference_camera(lay, ref.cameras)
+        det = OnlineDetector(ref, index, config)
+        cam0 = next(iter(ref.cameras.values()))
+        det.warm_up(cam0.resized(intr.width, intr.height) if not isinstance(intr, dict) else cam0)
+        rss0 = rss_bytes()
+        t0 = time.perf_counter()
+        results, secs, rss = _run_round(det, frames_from_folder(lay.inference_images, intr))
+        wall = time.perf_counter() - t0
+        online = {r.name: r.mask for r in results}
+        ok = [r for r in results if r.ok]
+        w = min(window, len(secs))
+        row: dict[str, Any] = {"frames": len(results), "localised": len(ok), "fps": len(results) / sum(secs),
+                               "wall_s": wall, "fps_first": w / sum(secs[:w]), "fps_last": w / sum(secs[-w:]),
+                               "breakdown_ms": timing_summary([r.timings_ms for r in ok], MODULES),
+                               "breakdown_ms_last": timing_summary([r.timings_ms for r in ok[-w:]], MODULES),
+                               "rss_after_warm_up_bytes": rss0, "rss_max_sampled_bytes": max(rss or [0])}
+        row["memory"] = memory_figures(det)
+        t0 = time.perf_counter()
+        refined = det.refine(refine_steps)
+        row["refine_s"] = time.perf_counter() - t0
+        row["memory_after_refine"] = memory_figures(det)
+        gt = load_gt_masks(lay.gt_masks)
+        row["online"] = scores(online, gt)
+        row["refined"] = scores(refined, gt)
+        out[key] = row
+        del det, results, online, refined, gt
+    s, lg = out["short"], out["long"]
+    out["peak_rss_bytes"] = peak_rss_bytes()
+    out["fps_last_over_first"] = lg["fps_last"] / lg["fps_first"]
+    out["f1_delta"] = {k: lg[k]["f1"] - s[k]["f1"] for k in ("online", "refined")}
+    out["targets"] = {"peak_rss_le_3GB": out["peak_rss_bytes"] <= 3e9,
+                      "fps_last_ge_0.9_first": out["fps_last_over_first"] >= 0.9,
+                      "f1_within_0.02": all(abs(v) <= 0.02 for v in out["f1_delta"].values())}
+    return out
+
+
 def bench_summary(scenes: list[dict]) -> dict:
     """Means over scenes of every score, FPS, breakdown, speedup, sweep and flagged fraction."""
     def m(get):
@@ -238,6 +374,11 @@ def bench_summary(scenes: list[dict]) -> dict:
                        for v in ("online_fused_cue", "refined_fused_cue")}
     out["flagged_fraction"] = {k: m(lambda s, k=k: s.get("flagged_fraction", {}).get(k)) for k in ("online", "refined")}
     out["fps"] = m(lambda s: s["fps"])
+    # the per-frame memory budget: the largest peak RSS, the mean bytes of a kept view
+    out["memory"] = {"peak_rss_bytes": max((s["memory"]["peak_rss_bytes"] for s in scenes if "memory" in s),
+                                           default=None),
+                     "bytes_per_view": m(lambda s: s.get("memory", {}).get("bytes_per_view")),
+                     "nnz_per_view": m(lambda s: s.get("memory", {}).get("nnz_per_view"))}
     out["fusion_speedup"] = m(lambda s: s.get("fusion_speedup"))
     mods = scenes[0]["breakdown_ms"].keys() if scenes else []
     out["breakdown_ms"] = {k: m(lambda s, k=k: s["breakdown_ms"][k]) for k in mods}
@@ -251,5 +392,5 @@ def bench_document(scenes: list[dict], settings: Mapping[str, Any]) -> dict:
     numbers at the top level, the settings (with the resolved change config)."""
     mean = bench_summary(scenes)
     return {"scenes": {r["scene"]: r for r in scenes}, "mean": mean,
-            **{k: mean[k] for k in ("fps", "breakdown_ms", "fusion_speedup", "sweep")},
+            **{k: mean[k] for k in ("fps", "breakdown_ms", "memory", "fusion_speedup", "sweep")},
             "settings": {**settings, "n_scenes": len(scenes)}}

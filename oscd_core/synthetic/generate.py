@@ -10,6 +10,7 @@ the `dev` benchmark suite. Same preset + seed → byte-identical files.
 from __future__ import annotations
 
 import contextlib
+import copy
 import hashlib
 import json
 import logging
@@ -138,8 +139,14 @@ def _layout_doc(rounds: int) -> dict:
 
 
 def generate_site(preset: str | SynthConfig, seed: int, out: str | Path, rounds: int = 1,
-                  preview: bool = False, device: str = "cpu") -> Path:
+                  preview: bool = False, device: str = "cpu", inference_views: int | None = None) -> Path:
     """Generate one synthetic site (reference + `rounds` inspection rounds) into `out`.
+
+    `inference_views`: a long round (issue 13): each round is captured along the same
+    inspection path with this many views instead of `capture.n_inference`, with the same
+    changes and distractors as the preset's site of this seed (they are drawn with the
+    preset's views, as without the option; only the per-view exposure jitter is drawn per
+    view). None: the preset's output, unchanged.
 
     `out` must be missing, empty or an earlier output of this generator (it is replaced)."""
     config = get_preset(preset)
@@ -149,7 +156,7 @@ def generate_site(preset: str | SynthConfig, seed: int, out: str | Path, rounds:
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / MANIFEST).is_file())):
         raise InputError(f"{out} exists and is not an earlier synthetic site; choose an empty or new folder")
     t0 = time.perf_counter()
-    write_site_atomically(out, lambda tmp: _generate(config, seed, tmp, rounds, device), preview)
+    write_site_atomically(out, lambda tmp: _generate(config, seed, tmp, rounds, device, inference_views), preview)
     log.info("synthetic site %s seed %d (%d round(s)) written to %s in %.1f s", config.name, seed, rounds, out,
              time.perf_counter() - t0)
     return out
@@ -173,7 +180,8 @@ def write_site_atomically(out: Path, build: Callable[[Path], dict], preview: boo
     return manifest
 
 
-def _generate(config: SynthConfig, seed: int, out: Path, rounds: int, device: str) -> dict:
+def _generate(config: SynthConfig, seed: int, out: Path, rounds: int, device: str,
+              inference_views: int | None = None) -> dict:
     cap = config.capture
     state, bank = build_site(config, np.random.default_rng([seed, 0]))
     tex = DeviceTextures(bank, device)
@@ -196,11 +204,16 @@ def _generate(config: SynthConfig, seed: int, out: Path, rounds: int, device: st
         rng = np.random.default_rng([seed, k])
         rdir_rel = "." if rounds == 1 else f"round_{k:03d}"
         rdir = out / rdir_rel
+        path_rng = copy.deepcopy(rng)
         cams = inference_cameras(config, state, rng)
-        names = [f"inf_{i:04d}" for i in range(len(cams))]
         with _torch_single_thread():
             changed_state, changes = sample_round_changes(config, state, cams, rng, k, device)
         light, base_il, distractors = sample_distractors(config, changed_state, rng)
+        if inference_views is not None:   # the same path (same draws), sampled with more views
+            long_cfg = config.model_copy(update={"capture": config.capture.model_copy(
+                update={"n_inference": int(inference_views)})})
+            cams = inference_cameras(long_cfg, state, path_rng)
+        names = [f"inf_{i:04d}" for i in range(len(cams))]
         post = replace(changed_state, light=light)
         jitter = config.distractors.per_view_exposure
         ils = [Illumination(base_il.exposure * float(1 + rng.uniform(-jitter, jitter)), base_il.white_balance,
@@ -247,6 +260,7 @@ def _generate(config: SynthConfig, seed: int, out: Path, rounds: int, device: st
     manifest = {
         "generator": GENERATOR, "generator_version": GENERATOR_VERSION, "config_hash": _config_hash(config),
         "preset": config.name, "seed": seed, "n_rounds": rounds, "config": config.model_dump(mode="json"),
+        **({} if inference_views is None else {"inference_views": int(inference_views)}),
         "image_size": [cap.width, cap.height], "intrinsics": intrinsics(config), "layout": _layout_doc(rounds),
         "reference": {"dir": "reference_scene", "views": [f"{n}.png" for n in ref_names], "n_points": int(len(pts)),
                       "light": initial.light.to_dict(), "objects": [o.to_dict() for o in initial.objects]},

@@ -1,0 +1,224 @@
+"""Bounded memory for rounds of any length (issue 13, item 4; METHOD.md §4).
+
+A round's fusion needs every view's cue and sparse blending weights (W and Wᵀ as CSR,
+≈ 25 MB per view at 320×240 with `min_weight` 1e-3) for as long as the round lasts:
+online steps sample any past frame, refinement samples all of them. `ViewCache` keeps at
+most `fusion.hot_views` views' arrays in RAM (least recently used out first) and spills
+the others, once each, to a per-round scratch folder (one raw file per view, written
+atomically, immutable), from which a view is read back in one read the next time a step
+draws it. A view's metadata (name, camera, sizes, its file) always stays in RAM, so
+`ChangeState.views` stays a plain list and every reader of `view.cue` / `view.col` … is
+unchanged: `ChangeView.__getattr__` reloads the arrays of a spilled view on first use.
+The arrays come back bit-identical, so the masks are the same as with everything in RAM.
+
+Reads are hidden behind compute: the online schedule's draws for the next frame are
+known in advance (they depend only on the RNG and the frame count), so `prefetch` reads
+the cold views a frame will draw in a background thread while the next frame is
+localised, rendered and its cues computed; refinement reads a window of draws ahead.
+
+Pickling: a state whose views never left RAM pickles inline (as before). Once a round has
+spilled, pickling first writes the views still only in RAM and then pickles only their
+metadata and the scratch folder's path: small, and the folder is kept (not deleted at
+exit) because a pickle refers to it. A state unpickled after the folder is gone raises
+`ScratchError` at the first view it needs (re-run the online stage); a re-run of the
+online stage always starts a fresh folder, so it never overwrites one that a persisted
+state refers to.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import tempfile
+import threading
+import weakref
+from collections import OrderedDict
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from ..errors import OscdError
+
+if TYPE_CHECKING:
+    from .representation import ChangeView
+
+log = logging.getLogger(__name__)
+
+#: the per-view arrays that are spilled (all other fields are metadata, kept in RAM)
+ARRAYS = ("cue", "crow", "col", "val", "crow_t", "col_t", "val_t")
+_ALIGN = 8
+
+
+class ScratchError(OscdError):
+    """The scratch folder of a round's views cannot be written or read back."""
+
+
+def view_nbytes(view: "ChangeView") -> int:
+    """Bytes of a view's arrays (what it costs in RAM when hot, on disk when spilled)."""
+    return int(sum(getattr(view, a).numel() * getattr(view, a).element_size() for a in ARRAYS))
+
+
+def default_scratch_root() -> Path:
+    """$OSCD_SCRATCH, else the system temporary folder."""
+    return Path(os.environ.get("OSCD_SCRATCH") or tempfile.gettempdir())
+
+
+class ViewCache:
+    """The hot views of one round (an LRU of at most `capacity` views' arrays; 0: all in
+    RAM, nothing spilled) and the round's scratch folder, created under `root` at the first
+    spill."""
+
+    def __init__(self, capacity: int = 0, root: str | Path | None = None):
+        self.capacity = int(capacity)
+        self.root = None if root is None else str(root)
+        self.folder: Path | None = None
+        self.stats = {"spilled": 0, "loads": 0, "prefetched": 0, "bytes_written": 0, "bytes_read": 0}
+        self._next = 0
+        self._hot: OrderedDict[int, "ChangeView"] = OrderedDict()
+        self._pending: dict[int, Future] = {}
+        self._pool: ThreadPoolExecutor | None = None
+        self._lock = threading.Lock()
+        self._finalizer: weakref.finalize | None = None
+
+    # -- registration and recency --------------------------------------------------------
+    def register(self, view: "ChangeView") -> None:
+        """Take `view` (its arrays in RAM) into this cache as the most recently used."""
+        view._cache, view._key = self, self._next
+        view._nbytes = view_nbytes(view)
+        self._next += 1
+        self.touch(view)
+
+    def touch(self, view: "ChangeView") -> None:
+        """Mark `view` (hot) as just used; spill the least recently used beyond capacity."""
+        self._hot[view._key] = view
+        self._hot.move_to_end(view._key)
+        if self.capacity > 0:
+            while len(self._hot) > self.capacity:
+                _, old = self._hot.popitem(last=False)
+                self._evict(old)
+
+    @property
+    def n_hot(self) -> int:
+        return len(self._hot)
+
+    def hot_bytes(self) -> int:
+        return int(sum(v._nbytes for v in self._hot.values()))
+
+    # -- disk ----------------------------------------------------------------------------
+    def _ensure_folder(self) -> Path:
+        if self.folder is None:
+            root = Path(self.root) if self.root else default_scratch_root()
+            try:
+                root.mkdir(parents=True, exist_ok=True)
+                self.folder = Path(tempfile.mkdtemp(prefix="oscd-views-", dir=root))
+            except OSError as exc:
+                raise ScratchError(f"cannot create a scratch folder for the round's views under {root}: "
+                                   f"{exc.strerror or exc}; set fusion.scratch_dir (or $OSCD_SCRATCH) to a "
+                                   "writable folder") from exc
+            # removed when the cache goes (or at exit) unless a pickle refers to it
+            self._finalizer = weakref.finalize(self, shutil.rmtree, str(self.folder), True)
+            log.info("round views spill to %s (%d hot views in RAM)", self.folder, self.capacity)
+        return self.folder
+
+    def _write(self, view: "ChangeView") -> None:
+        folder = self._ensure_folder()
+        path = folder / f"{view._key:07d}.bin"
+        tmp = folder / f".{view._key:07d}.tmp"
+        layout, off = [], 0
+        try:
+            with open(tmp, "wb") as f:
+                for name in ARRAYS:
+                    a = np.ascontiguousarray(getattr(view, name).numpy())
+                    f.write(memoryview(a).cast("B"))
+                    pad = (-a.nbytes) % _ALIGN
+                    if pad:
+                        f.write(b"\0" * pad)
+                    layout.append((name, a.dtype.str, int(a.size), off))
+                    off += a.nbytes + pad
+            os.replace(tmp, path)
+        except OSError as exc:
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
+            raise ScratchError(f"cannot spill view {view.name!r} ({view._nbytes / 1e6:.1f} MB) to the scratch "
+                               f"folder {folder}: {exc.strerror or exc}; free space there or point "
+                               "fusion.scratch_dir (or $OSCD_SCRATCH) to a disk with room (about that much per "
+                               "frame of the round)") from exc
+        view._file, view._layout, view._file_bytes = str(path), layout, off
+        self.stats["spilled"] += 1
+        self.stats["bytes_written"] += off
+
+    def _evict(self, view: "ChangeView") -> None:
+        if view._file is None:
+            self._write(view)
+        for name in ARRAYS:
+            view.__dict__.pop(name, None)
+        view._W = view._WT = None
+
+    def flush(self) -> None:
+        """Write every hot view not yet on disk (before pickling a spilled round)."""
+        for v in list(self._hot.values()):
+            if v._file is None:
+                self._write(v)
+
+    @staticmethod
+    def _read(path: str, nbytes: int) -> np.ndarray:
+        try:
+            buf = np.empty(nbytes, np.uint8)
+            with open(path, "rb") as f:
+                got = f.readinto(memoryview(buf))
+        except OSError as exc:
+            raise ScratchError(f"cannot read the spilled view {path}: {exc.strerror or exc}; the round's scratch "
+                               "folder is gone or unreadable: re-run the online stage") from exc
+        if got != nbytes:
+            raise ScratchError(f"the spilled view {path} is truncated ({got} of {nbytes} bytes): re-run the "
+                               "online stage")
+        return buf
+
+    def load(self, view: "ChangeView") -> None:
+        """Read a spilled view's arrays back into RAM (from a prefetch when one is pending)."""
+        with self._lock:
+            fut = self._pending.pop(view._key, None)
+        buf = fut.result() if fut is not None else self._read(view._file, view._file_bytes)
+        for name, dt, n, off in view._layout:
+            a = buf[off:off + n * np.dtype(dt).itemsize].view(dt)
+            view.__dict__[name] = torch.from_numpy(a)
+        self.stats["loads"] += 1
+        self.stats["bytes_read"] += view._file_bytes
+        self.touch(view)
+
+    def prefetch(self, views: list["ChangeView"]) -> None:
+        """Read the spilled ones of `views` in a background thread (each at most once, at
+        most capacity/2 in flight); reads pending for other views are dropped."""
+        cold = list({v._key: v for v in views if v._file is not None and "val" not in v.__dict__}.values())
+        cold = cold[: max(1, self.capacity // 2)]
+        keys = {v._key for v in cold}
+        with self._lock:
+            for k in [k for k in self._pending if k not in keys]:
+                self._pending.pop(k).cancel()
+            if not cold:
+                return
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(1, thread_name_prefix="oscd-prefetch")
+            for v in cold:
+                if v._key not in self._pending:
+                    self._pending[v._key] = self._pool.submit(self._read, v._file, v._file_bytes)
+                    self.stats["prefetched"] += 1
+
+    # -- pickling ------------------------------------------------------------------------
+    def __getstate__(self):
+        if self.folder is not None:
+            self.flush()
+            if self._finalizer is not None:
+                self._finalizer.detach()   # a pickle refers to the folder: keep it
+        return {"capacity": self.capacity, "root": self.root, "folder": self.folder, "stats": dict(self.stats),
+                "_next": self._next}
+
+    def __setstate__(self, s):
+        self.__init__(s["capacity"], s["root"])
+        self.folder, self.stats, self._next = s["folder"], s["stats"], s["_next"]
