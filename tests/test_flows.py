@@ -307,5 +307,8 @@ def test_failed_update_rerun_skips_detection(tmp_path, monkeypatch):
         runs = [r for r in client.read_flow_runs() if r.parameters.get("store") == str(root)]
         rerun = next(r for r in runs if r.state_name == "Completed")
         task_runs = client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[rerun.id])))
-    states = {t.name.rsplit("-", 1)[0]: t.state_name for t in task_runs}
-    assert states["detect-online"] == "Cached" and states["update-scene"] == "Completed"
+    states: dict[str, list[str]] = {}
+    for t in task_runs:   # both attempts of the run (retried in place): detection ran once, then cached
+        states.setdefault(t.name.rsplit("-", 1)[0], []).append(t.state_name)
+    assert sorted(states["detect-online"]) == ["Cached", "Completed"]
+    assert sorted(states["update-scene"]) == ["Completed", "Failed"]
