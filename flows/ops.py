@@ -64,8 +64,9 @@ def site_slot(site_id: str, timeout: float | None = None, lease_s: float = 120.0
     """Hold the site's slot of its global concurrency limit (created on first use, limit 1)
     for the whole flow: a second flow of the same site, on any host served by the same
     Prefect API, waits here (or, after `timeout` s — default $OSCD_SITE_SLOT_TIMEOUT —
-    fails with one StoreError). The slot is a lease renewed every `lease_s`/3 s, so a killed
-    holder frees it after at most `lease_s`. Outside a flow run, or when the API refuses
+    fails with one StoreError). The slot is a lease renewed every `lease_s`/3 s: a killed
+    holder's lease expires after `lease_s`, and a Prefect server running its services
+    (`oscd server`) then revokes it. Outside a flow run, or when the API refuses
     global concurrency limits, a no-op with a logged note (the site's file locks still hold).
 
     (Prefect's `concurrency()` context manager leaves a timed-out acquisition queued in

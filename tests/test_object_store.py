@@ -231,6 +231,15 @@ def test_writer_killed_mid_commit_leaves_the_last_commit(s3, surveyed, tmp_path)
             proc.wait(timeout=30)
     assert proc.returncode == -signal.SIGKILL
     assert start.stage == "detect" and start.round == 1 and start.metadata["batch"] == 0
+    # the killed writer's lease on the site's concurrency slot expires, but only a Prefect server
+    # that runs its services (`oscd server`) revokes it; this session's test API does not: free
+    # the slot as that service would, so the next round of this site can run
+    from prefect.client.orchestration import get_client
+
+    from flows.ops import site_limit_name
+
+    with get_client(sync_client=True) as client:
+        client.delete_global_concurrency_limit_by_name(site_limit_name(ch.SITE))
 
     reopened = CampaignStore(ROOT).site(ch.SITE)
     assert reopened.head() == start.snapshot_id
