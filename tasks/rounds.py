@@ -139,7 +139,7 @@ def refine_round(site, snapshot: str, outcome: OnlineOutcome, config: RoundConfi
     """Post-refinement: continue the fusion on all frames, refined masks by frame name."""
     steps = config.refine_steps
     if steps is None:
-        steps = change_config(config.change).fusion.refine_steps
+        steps = change_config(config.change).fusion.refinement_steps(len(outcome.state.views))
     state = outcome.state.fork()   # the online stage's (cached, persisted) result is not changed
     optimise(state, steps, progress="refining change masks")
     masks = state.masks()

@@ -34,7 +34,9 @@ def test_bench_detect_writes_the_documented_json(tmp_path):
     for block in (scene, data["mean"]):
         assert all(_scores_ok(block[m]) for m in METHODS)
         assert all(_scores_ok(block["baselines"][b]) for b in BASELINES)
-        assert all(_scores_ok(block["variants"][v]) for v in ("online_fused_cue", "refined_fused_cue"))
+        assert all(_scores_ok(block["variants"][v]) for v in ("online_fused", "refined_fused"))   # the paper's rule
+        assert all(_scores_ok(block["paper"][k]) for k in ("online", "refined"))   # the paper preset, same poses
+        assert all(0.0 <= v <= 1.0 for v in block["paper"]["flagged_fraction"].values())
         assert set(block["breakdown_ms"]) == MODULES and block["breakdown_ms"]["render"] > 0
         assert set(block["sweep"]) == {"2", "4", "8", "16", "32"}
         assert all(v["fps"] > 0 and 0 <= v["f1"] <= 1 for v in block["sweep"].values())

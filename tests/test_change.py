@@ -408,7 +408,7 @@ def test_end_to_end_tiny_site_beats_pairwise(tiny_sites):
 
 @pytest.fixture(scope="module")
 def distractor_round(tiny_sites):
-    """The distractor-only round of the tiny site, online, then refined (800 steps)."""
+    """The distractor-only round of the tiny site, online, then refined (the preset's budget)."""
     site, dis, ref, index = tiny_sites
     det, res, gt = _run_round(dis, ref, index, ChangeConfig.preset("cpu"))
     assert not any(m.any() for m in gt.values())
@@ -416,27 +416,30 @@ def distractor_round(tiny_sites):
     assert len(ok) >= len(res) - 1
     from oscd_core.change.baselines import pairwise_masks
 
+    from oscd_core.change.online import replay_online
+
     pairwise = float(np.mean([m.mean() for m in pairwise_masks(det.cues).values()]))
     online = float(np.mean([r.mask.mean() for r in ok]))
-    refined = float(np.mean([m.mean() for m in det.refine(800).values()]))
-    return online, refined, pairwise
+    fused_only, _, _ = replay_online(det.gaussians, det.state.views, det.config, rule="fused")
+    fused_only = float(np.mean([m.mean() for m in fused_only.values()]))
+    refined = float(np.mean([m.mean() for m in det.refine().values()]))
+    return online, refined, pairwise, fused_only
 
 
 @pytest.mark.slow
 def test_distractor_only_round_gives_near_empty_online_masks(distractor_round):
-    online, _, pairwise = distractor_round
-    assert online < 0.02, online            # measured 0.7 % (pairwise 3.5 %) on tiny seed 1
-    assert online < pairwise
+    # the fused map alone: measured 0.7 % on tiny seed 1 (pairwise 3.5 %); the default masks blend
+    # in the frame's own cue (cue_weight 0.75, chosen on the dev and real suites), 2.2 % here
+    online, _, pairwise, fused_only = distractor_round
+    assert fused_only < 0.01, fused_only
+    assert online < 0.7 * pairwise, (online, pairwise)
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason=(
-    "800 refinement steps over all frames push the few strongest distractor cues (a moved light's shadow on "
-    "the tiny reference, 300 iterations at 160x120, which lacks the frames' fine texture) past L_SSF's "
-    "adaptive threshold; measured on tiny seed 1: 2.9% of pixels flagged after refinement (online 0.7%); "
-    "on the dev references' distractor-only rounds the online masks flag 1.0-1.6%"))
 def test_distractor_only_round_stays_near_empty_after_refinement(distractor_round):
-    _, refined, _ = distractor_round
+    # 800 steps with the paper's rule flagged 2.9 % here (a moved light's shadow on the tiny
+    # reference); a budget per view and the frame's own cue in the mask keep it below 2 %
+    _, refined, _, _ = distractor_round
     assert refined < 0.02, refined
 
 

@@ -27,6 +27,11 @@ def test_presets_state_their_resolved_values():
     assert (paper.pixel_cue, paper.feature_upsample, paper.pixel_quantile, paper.pixel_floor, paper.feature_floor) \
         == ("l1_dssim", 1.0, 1.0, 0.0, 0.0)
     assert ChangeConfig.preset("cpu") == ChangeConfig.preset("cpu", {})
+    # masks and refinement: the paper's m > 0.5 after 3000 steps; ours blends the frame's cue, a budget per view
+    pf, ours = ChangeConfig.preset("paper").fusion, ChangeConfig.preset("cpu").fusion
+    assert (pf.mask_rule, pf.refinement_steps(4), pf.refinement_steps(25)) == ("fused", 3000, 3000)
+    assert ours.mask_rule == "fused_cue" and ours.refinement_steps(4) == 4 * ours.refine_steps_per_view
+    assert ChangeConfig.preset("gpu").fusion.model_dump(exclude={"path"}) == ours.model_dump(exclude={"path"})
     with pytest.raises(InputError, match="unknown change-detection preset"):
         ChangeConfig.preset("turbo")
 

@@ -23,13 +23,16 @@ def test_scores_and_summary_are_plain_dicts():
     block = {"miou": 0.5, "f1": 0.6}
     scene = {"scene": "x", "online": block, "refined": block, "offline": block, "fps": 2.0,
              "baselines": {b: block for b in ("mv3dcd", "pairwise", "nearest")},
-             "variants": {v: block for v in ("online_fused_cue", "refined_fused_cue")},
+             "variants": {v: block for v in ("online_fused", "refined_fused")},
+             "paper": {"online": block, "refined": block, "flagged_fraction": {"online": 0.0, "refined": 0.2}},
              "flagged_fraction": {"online": 0.1, "refined": 0.3}, "breakdown_ms": {"render": 4.0},
              "sweep": {"2": {"f1": 0.5, "fps": 3.0}}}
     other = {**scene, "scene": "y", "fps": 4.0, "flagged_fraction": {"online": 0.3, "refined": 0.1}}
     mean = bench_summary([scene, other])
     assert mean["fps"] == 3.0 and mean["flagged_fraction"] == pytest.approx({"online": 0.2, "refined": 0.2})
     assert mean["baselines"]["nearest"] == {"miou": 0.5, "f1": 0.6} and mean["sweep"]["2"]["fps"] == 3.0
+    assert mean["variants"]["refined_fused"] == block and mean["paper"]["online"] == block
+    assert mean["paper"]["flagged_fraction"] == pytest.approx({"online": 0.0, "refined": 0.2})
 
 
 def test_pose_errors_after_alignment():

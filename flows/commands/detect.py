@@ -59,9 +59,15 @@ def print_table(scenes: list[dict], mean: dict) -> None:
                    + f"{s['fps']:>7.2f}")
     typer.echo(f"{'mean':<24}" + "".join(f"{get(mean, c)['miou']:>8.3f}{get(mean, c)['f1']:>8.3f}" for c in cols)
                + f"{mean['fps']:>7.2f}")
-    if mean.get("variants", {}).get("online_fused_cue", {}).get("f1") is not None:
-        typer.echo("mask rule 'fused_cue' (variant): " + ", ".join(
-            f"{k.split('_')[0]} mIoU {v['miou']:.3f} F1 {v['f1']:.3f}" for k, v in mean["variants"].items()))
+    for k, v in mean.get("variants", {}).items():
+        if v.get("f1") is not None:
+            stage, rule = k.split("_", 1)
+            typer.echo(f"mask rule '{rule}' (variant), {stage}: mIoU {v['miou']:.3f} F1 {v['f1']:.3f}")
+    paper = mean.get("paper", {})
+    if paper.get("online", {}).get("f1") is not None:
+        pf = paper.get("flagged_fraction", {})
+        typer.echo(f"paper preset (same poses): online F1 {paper['online']['f1']:.3f}, refined F1 "
+                   f"{paper['refined']['f1']:.3f}; pixels flagged {pf.get('online') or 0:.2%} / {pf.get('refined') or 0:.2%}")
     ff = mean.get("flagged_fraction", {})
     if ff.get("online") is not None:
         typer.echo(f"pixels flagged: online {ff['online']:.2%}, refined {ff['refined']:.2%}")
@@ -101,7 +107,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         colmap: Optional[Path] = typer.Option(None, "--colmap", help="COLMAP model of the reference (skips SfM)"),
         reference_ply: Optional[Path] = typer.Option(None, "--reference-ply", help="reference 3DGS PLY (skips training)"),
         gt_poses: bool = typer.Option(False, "--gt-poses", help="use reference_scene/sparse_gt as the reference model"),
-        refine_steps: Optional[int] = typer.Option(None, "--refine-steps", help="post-refinement steps (default 3000)"),
+        refine_steps: Optional[int] = typer.Option(None, "--refine-steps", help="post-refinement steps (default: the "
+                                                   "preset's budget per view)"),
         train_preset: Optional[str] = typer.Option(None, "--train-preset", help="3DGS training preset (default: cpu, "
                                                    "gpu for --preset gpu)"),
         train_iters: Optional[int] = typer.Option(None, "--train-iters", help="shorter 3DGS schedule (iterations)"),
@@ -130,7 +137,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         sets: Optional[list[str]] = typer.Option(None, "--set", help=SET_HELP),
         train_preset: Optional[str] = typer.Option(None, "--train-preset", help="3DGS training preset"),
         cache: Path = typer.Option(Path("out/bench_detect_cache"), "--cache", help="per-scene reference cache"),
-        refine_steps: int = typer.Option(3000, "--refine-steps"),
+        refine_steps: Optional[int] = typer.Option(None, "--refine-steps", help="post-refinement steps (default: "
+                                                   "the preset's budget per view)"),
         offline_steps: int = typer.Option(3000, "--offline-steps"),
         speed_steps: int = typer.Option(8, "--speed-steps", help="fusion steps timed on both paths"),
         train_iters: Optional[int] = typer.Option(None, "--train-iters", help="shorter 3DGS schedule (iterations)"),

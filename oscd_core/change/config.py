@@ -5,7 +5,7 @@ weights and SSIM window (§3), the change-value mapping, L_SSF, the Adam steps p
 frame and the past-frame sampling bias (§4), the refinement/offline budgets, and
 the baselines' thresholds (§7). Presets state their resolved values: `cpu` (the
 default; 2-core machine), `gpu` (paper resolution, XFeat on CUDA), `paper` (the
-paper's exact cues on the CPU). Overrides: `ChangeConfig.preset(name, {"cues.x": v})`.
+paper's exact cues, mask rule and refinement budget on the CPU). Overrides: `ChangeConfig.preset(name, {"cues.x": v})`.
 """
 
 from __future__ import annotations
@@ -78,9 +78,13 @@ class FusionConfig(BaseModel):
     value_scale: float = Field(0.28209479177387814, description="SH C0 = 0.2821 (official code)")
     mask_threshold: float = Field(0.5, description="binary mask: m > mask_threshold")
     mask_rule: Literal["fused", "fused_cue"] = Field(
-        "fused", description="'fused' = the method's m > mask_threshold; 'fused_cue' (a variant, measured in "
-        "`oscd bench detect`) = (m + C/2)/2 > mask_threshold: the multi-view change map averaged with the "
-        "frame's own cue C ∈ [0, 2]")
+        "fused", description="'fused' = the method's m > mask_threshold (the paper); 'fused_cue' = "
+        "(1 − cue_weight)·m + cue_weight·C/2 > mask_threshold: the multi-view change map blended with the frame's "
+        "own cue C ∈ [0, 2]. R_change keeps R_ref's geometry, so an added object can only be attributed to the "
+        "surface behind it, which differs per view: its frame's own cue carries that view-dependent evidence, the "
+        "fused map the multi-view consistency")
+    cue_weight: float = Field(0.5, ge=0.0, le=1.0, description="'fused_cue': weight of the frame's own cue C/2 "
+                              "(0: the fused map alone; 1: the pairwise cue alone)")
     regulariser: bool = Field(True, description="the log(1 + mean(M)^2) term of L_SSF (False: paper's ablation)")
     n_iter: int = Field(16, description="Adam steps per incoming frame (paper: 16; speed/accuracy knob)")
     current_frame_prob: float = Field(1 / 3, description="probability that a step uses the current frame")
@@ -89,11 +93,21 @@ class FusionConfig(BaseModel):
     beta1: float = 0.9
     beta2: float = 0.999
     adam_eps: float = Field(1e-15, description="Adam epsilon (3DGS)")
-    refine_steps: int = Field(3000, description="post-refinement: extra steps over all frames (fixed budget)")
+    refine_steps: int | None = Field(None, description="post-refinement: extra steps over all frames (a fixed "
+                                     "budget; None: refine_steps_per_view × the round's views)")
+    refine_steps_per_view: int = Field(25, ge=0, description="refinement budget per view when refine_steps is None. "
+                                       "Every step moves d by about lr (Adam), so a Gaussian with a net positive "
+                                       "gradient keeps climbing: a budget that does not grow with the views "
+                                       "(3000 steps for 4 photos) spreads changes over whole Gaussians and "
+                                       "surfaces; measured on the dev and real suites (README)")
     offline_steps: int = Field(3000, description="offline mode: joint steps over all frames")
     path: Literal["sparse", "autograd"] = Field("sparse", description="sparse blending weights or the rasteriser")
     min_weight: float = Field(1e-3, description="blending weights below this are dropped from W_view")
     seed: int = 0
+
+    def refinement_steps(self, n_views: int) -> int:
+        """The post-refinement budget of a round of `n_views` views."""
+        return self.refine_steps if self.refine_steps is not None else self.refine_steps_per_view * n_views
     hot_views: int = Field(32, ge=0, description="views whose cue and sparse weights stay in RAM (least recently "
                            "used out first); the others are spilled to a scratch folder and read back when drawn, "
                            "so a round's memory does not grow with its length (0: all in RAM)")
@@ -139,19 +153,24 @@ class ChangeConfig(BaseModel):
 #: own resolution, plain min–max normalisation of both cues, no floors
 PAPER_CUES = {"pixel_cue": "l1_dssim", "feature_upsample": 1.0, "pixel_quantile": 1.0, "pixel_floor": 0.0,
               "feature_floor": 0.0}
+#: the paper's masks and refinement: m > 0.5, a fixed 3000 steps after the round
+PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000}
+#: this project's masks and refinement (chosen on the dev and real suites together, README)
+OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "refine_steps": None, "refine_steps_per_view": 25}
 
 CHANGE_PRESETS: dict[str, dict] = {
     # 2-core CPU (the default): frames up to 640 px (the 320x240 dev suite at full size), the
     # project's texture cue with its floors, XFeat at 2x on the CPU, sparse fusion
     "cpu": {"pose": "cpu", "max_side": 640, "cues": {"feature_max_side": 1280, "device": "cpu"},
-            "fusion": {"path": "sparse"}},
+            "fusion": {"path": "sparse", **OUR_FUSION}},
     # GPU host: the paper's resolution class (1008x560), XFeat (pose and cue) on CUDA; the
     # rasteriser and fusion of the online loop stay on the CPU (numba tiles, sparse CSR)
     "gpu": {"pose": "gpu", "max_side": 1008, "cues": {"feature_max_side": 2048, "device": "cuda"},
-            "fusion": {"path": "sparse"}},
-    # the paper's method on a CPU machine: the `cpu` preset with the paper's exact cues
+            "fusion": {"path": "sparse", **OUR_FUSION}},
+    # the paper's method on a CPU machine: the `cpu` preset with the paper's exact cues, masks
+    # and refinement
     "paper": {"pose": "cpu", "max_side": 640, "cues": {"feature_max_side": 1280, "device": "cpu", **PAPER_CUES},
-              "fusion": {"path": "sparse"}},
+              "fusion": {"path": "sparse", **PAPER_FUSION}},
 }
 
 

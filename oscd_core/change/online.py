@@ -226,8 +226,9 @@ class OnlineDetector:
 
     def refine(self, extra_steps: int | None = None) -> dict[str, np.ndarray]:
         """Post-refinement: a fixed number of extra steps uniformly over all frames
-        (default `fusion.refine_steps`), then the refined mask of every localised frame."""
-        n = self.config.fusion.refine_steps if extra_steps is None else int(extra_steps)
+        (default `fusion.refinement_steps`: a budget per view), then the refined mask of every
+        localised frame."""
+        n = self.config.fusion.refinement_steps(len(self.state.views)) if extra_steps is None else int(extra_steps)
         optimise(self.state, n, progress="refining change masks")
         return self.state.masks()
 

@@ -209,12 +209,12 @@ class ChangeState:
 
     def mask(self, i: int, rule: str | None = None) -> np.ndarray:
         """Binary change mask at view i (H×W bool): m > threshold (`mask_rule` 'fused'), or
-        (m + C/2)/2 > threshold with the view's own cue C ('fused_cue')."""
+        (1 − w)·m + w·C/2 > threshold with the view's own cue C and w = `cue_weight` ('fused_cue')."""
         rule = rule or self.config.mask_rule
         m = self.change_map(i)
         if rule == "fused_cue":
-            v = self.views[i]
-            m = 0.5 * (m + 0.5 * v.cue.reshape(v.height, v.width))
+            v, w = self.views[i], self.config.cue_weight
+            m = (1.0 - w) * m + w * 0.5 * v.cue.reshape(v.height, v.width)
         elif rule != "fused":
             raise ValueError(f"unknown mask rule {rule!r}; choose 'fused' or 'fused_cue'")
         return (m > self.config.mask_threshold).numpy()

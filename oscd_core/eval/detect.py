@@ -154,7 +154,7 @@ def time_fusion(state: ChangeState, n_steps: int, backend: str) -> tuple[float, 
 
 
 def bench_scene(scene: str | Path, cache: str | Path, config: ChangeConfig, train: TrainConfig,
-                refine_steps: int = 3000, offline_steps: int = 3000, speed_steps: int = 8) -> dict:
+                refine_steps: int | None = None, offline_steps: int = 3000, speed_steps: int = 8) -> dict:
     """One scene of the change-detection benchmark (GT poses of the reference, GT masks).
     The reference is cached in `cache/<scene name>`."""
     scene = Path(scene)
@@ -190,10 +190,12 @@ def bench_scene(scene: str | Path, cache: str | Path, config: ChangeConfig, trai
     out["refine_s"] = time.perf_counter() - t0
     out["flagged_fraction"] = {"online": flagged_fraction(online, names, shape),
                                "refined": flagged_fraction(refined, names, shape)}
-    # the 'fused_cue' mask rule (a variant): the same fusion runs, masks thresholded with the frame's cue
-    variant, _, _ = replay_online(det.gaussians, state0.views, config, rule="fused_cue")
-    out["variants"] = {"online_fused_cue": scores(variant, gt),
-                       "refined_fused_cue": scores(det.state.masks("fused_cue"), gt)}
+    # the other mask rule (a variant): the same fusion runs, masks thresholded by the other rule
+    other = other_rule(config.fusion.mask_rule)
+    variant, _, _ = replay_online(det.gaussians, state0.views, config, rule=other)
+    out["variants"] = {f"online_{other}": scores(variant, gt), f"refined_{other}": scores(det.state.masks(other), gt)}
+    # the paper's configuration (`paper` preset: its cues, mask rule and refinement) on the same poses
+    out["paper"] = paper_on_same_views(det, state0.views, gt, names, shape)
     off = ChangeState.create(det.gaussians, config.fusion)
     off.views = list(state0.views)
     t0 = time.perf_counter()
@@ -221,6 +223,37 @@ def bench_scene(scene: str | Path, cache: str | Path, config: ChangeConfig, trai
         masks, fs, _ = replay_online(det.gaussians, state0.views, config, n_iter=n)
         out["sweep"][str(n)] = {"f1": scores(masks, gt)["f1"], "fps": len(results) / (non_fusion_s + fs)}
     return out
+
+
+def other_rule(rule: str) -> str:
+    """The mask rule the benchmark reports beside the configured one."""
+    return "fused" if rule == "fused_cue" else "fused_cue"
+
+
+def paper_on_same_views(det: OnlineDetector, views: list, gt: Mapping[str, np.ndarray], names: list[str],
+                        shape: tuple[int, int]) -> dict:
+    """The `paper` preset (its cues, 'fused' mask rule, refinement budget) on the poses and
+    sparse weights of `det`'s round (which kept its frames and renders): online and refined
+    scores and flagged fractions."""
+    import copy
+
+    from ..change.cues import compute_cues, get_dense_features
+
+    paper = ChangeConfig.preset("paper", {"fusion.hot_views": 0})
+    feats = get_dense_features(paper.cues)
+    pviews = []
+    for v in views:
+        v.matrices()                                    # read back when spilled
+        pv = copy.copy(v)
+        pv._cache = None
+        pv.cue = compute_cues(det.images[v.name], det.renders[v.name], paper.cues, feats).combined.reshape(-1).float()
+        pviews.append(pv)
+    online, _, st = replay_online(det.gaussians, pviews, paper)
+    optimise(st, paper.fusion.refinement_steps(len(pviews)), progress="refining (paper preset)")
+    refined = st.masks()
+    return {"online": scores(online, gt), "refined": scores(refined, gt),
+            "flagged_fraction": {"online": flagged_fraction(online, names, shape),
+                                 "refined": flagged_fraction(refined, names, shape)}}
 
 
 def peak_rss_bytes() -> int:
@@ -308,7 +341,7 @@ def _run_round(det: OnlineDetector, frames, every: int = 10) -> tuple[list[Frame
 
 
 def bench_long(scene: str | Path, cache: str | Path, config: ChangeConfig, train: TrainConfig, n: int,
-               refine_steps: int = 3000, window: int = 100) -> dict:
+               refine_steps: int | None = None, window: int = 100) -> dict:
     """`oscd bench detect --long N` (issue 13): the scene's 25-frame round, then a round of
     `n` frames along the same path with the same changes (synthetic tool, `long_site`),
     with the same reference and detector settings: peak RSS, FPS over the first and last
@@ -369,9 +402,13 @@ def bench_summary(scenes: list[dict]) -> dict:
                            for k in ("online", "refined", "offline")}
     out["baselines"] = {b: {"miou": m(lambda s, b=b: s["baselines"][b]["miou"]),
                             "f1": m(lambda s, b=b: s["baselines"][b]["f1"])} for b in ("mv3dcd", "pairwise", "nearest")}
+    variants = list(scenes[0].get("variants", {})) if scenes else []
     out["variants"] = {v: {"miou": m(lambda s, v=v: s.get("variants", {}).get(v, {}).get("miou")),
-                           "f1": m(lambda s, v=v: s.get("variants", {}).get(v, {}).get("f1"))}
-                       for v in ("online_fused_cue", "refined_fused_cue")}
+                           "f1": m(lambda s, v=v: s.get("variants", {}).get(v, {}).get("f1"))} for v in variants}
+    out["paper"] = {k: {"miou": m(lambda s, k=k: s.get("paper", {}).get(k, {}).get("miou")),
+                        "f1": m(lambda s, k=k: s.get("paper", {}).get(k, {}).get("f1"))} for k in ("online", "refined")}
+    out["paper"]["flagged_fraction"] = {k: m(lambda s, k=k: s.get("paper", {}).get("flagged_fraction", {}).get(k))
+                                        for k in ("online", "refined")}
     out["flagged_fraction"] = {k: m(lambda s, k=k: s.get("flagged_fraction", {}).get(k)) for k in ("online", "refined")}
     out["fps"] = m(lambda s: s["fps"])
     # the per-frame memory budget: the largest peak RSS, the mean bytes of a kept view
