@@ -488,9 +488,10 @@ def _long_round(g, cams, n=12):
     return frames, {f.name: cams[i % 3] for i, f in enumerate(frames)}
 
 
-def _run(g, frames, poses, hot, scratch):
+def _run(g, frames, poses, hot, scratch, **fusion_over):
     cfg = ChangeConfig.preset("cpu", {"cues.feature": "none", "fusion.n_iter": 5, "fusion.hot_views": hot,
-                                      "fusion.scratch_dir": str(scratch)})
+                                      "fusion.scratch_dir": str(scratch),
+                                      **{f"fusion.{k}": v for k, v in fusion_over.items()}})
     det = OnlineDetector(g, None, cfg)
     online = {r.name: r.mask for r in detect_online(g, None, frames, cfg, detector=det, poses=poses, progress=False)}
     return det, online
@@ -513,6 +514,46 @@ def test_spilled_views_give_the_same_masks_as_in_ram(wall_state, tmp_path):
     r_ram, r_spill = ram.refine(40), spill.refine(40)
     assert all(np.array_equal(r_ram[n], r_spill[n]) for n in r_ram)
     assert cache.n_hot <= 2
+
+
+def test_long_round_draws_from_a_reservoir_that_stays_in_ram(wall_state, tmp_path, monkeypatch):
+    """Beyond `reservoir_views` views, online draws come from a uniform sample of the round
+    that stays hot: the online phase reads nothing back from the scratch folder."""
+    g, cams, _ = wall_state
+    frames, poses = _long_round(g, cams, 30)
+    drawn = []
+    step = fusion.fusion_step
+    monkeypatch.setattr(fusion, "fusion_step", lambda st, i, *a, **k: (drawn.append((len(st.views) - 1, i)),
+                                                                         step(st, i, *a, **k))[1])
+    det, online = _run(g, frames, poses, 5, tmp_path, reservoir_views=4, refine_block_views=0)
+    st, cache = det.state, det.state.cache
+    assert len(st.reservoir) == 4 == len(set(st.reservoir)) and max(st.reservoir) < 30
+    assert cache.stats["spilled"] > 0 and cache.stats["loads"] == 0      # every draw was hot
+    assert all(i == k or i < k for k, i in drawn) and len(drawn) == 30 * 5
+    assert any(i < k - 5 for k, i in drawn)                             # old frames are still drawn
+    # a round no longer than the reservoir draws exactly as without one (the paper's schedule)
+    short, _ = _long_round(g, cams, 4)
+    a, on_a = _run(g, short, poses, 0, tmp_path, reservoir_views=4)
+    b, on_b = _run(g, short, poses, 0, tmp_path, reservoir_views=0)
+    assert torch.equal(a.state.d, b.state.d) and all(np.array_equal(on_a[n], on_b[n]) for n in on_a)
+
+
+def test_refinement_of_a_spilled_round_reads_each_view_once_per_pass(wall_state, tmp_path):
+    g, cams, _ = wall_state
+    frames, poses = _long_round(g, cams, 16)
+    counts = {}
+    for block in (0, 4):
+        det, _ = _run(g, frames, poses, 5, tmp_path / str(block), reservoir_views=4, refine_block_views=block)
+        before = det.state.cache.stats["loads"]
+        steps = fusion.optimise(det.state, 160)
+        counts[block] = det.state.cache.stats["loads"] - before
+        assert len(steps) == 160
+    assert counts[4] <= 16 < counts[0]                                  # blocks: one read per view and pass
+    st = ChangeState.create(g, ChangeConfig.preset("cpu", {"fusion.refine_block_views": 4}).fusion)
+    st.views = list(range(10))
+    idx = fusion._block_draws(st, 1000, 4)
+    assert len(idx) == 1000 and set(idx) == set(range(10))
+    assert max(np.bincount(idx)) < 140 and min(np.bincount(idx)) > 60   # about 100 each
 
 
 def test_spilled_state_pickles_by_reference_and_continues(wall_state, tmp_path):

@@ -111,6 +111,15 @@ class FusionConfig(BaseModel):
     hot_views: int = Field(32, ge=0, description="views whose cue and sparse weights stay in RAM (least recently "
                            "used out first); the others are spilled to a scratch folder and read back when drawn, "
                            "so a round's memory does not grow with its length (0: all in RAM)")
+    reservoir_views: int = Field(31, ge=0, description="online past-frame draws come from a uniform random sample "
+                                 "of at most this many of the round's views (reservoir sampling: at frame k every "
+                                 "view is drawn with probability 1/(k+1), as the paper's uniform draw, but the "
+                                 "views drawn stay in RAM: hot_views − 1 leaves room for the current one); rounds "
+                                 "of at most this many views draw exactly as the paper; 0: uniform over all views")
+    refine_block_views: int = Field(31, ge=0, description="refinement and the offline mode visit the views in "
+                                    "random blocks of at most this many (steps uniform within a block, in "
+                                    "proportion to its size), so a spilled round reads each view once per pass; "
+                                    "rounds of at most this many views draw uniformly as before; 0: always uniform")
     scratch_dir: str | None = Field(None, description="where the per-round scratch folders of spilled views go "
                                     "(None: $OSCD_SCRATCH, else the system temporary folder)")
 
@@ -153,8 +162,8 @@ class ChangeConfig(BaseModel):
 #: own resolution, plain min–max normalisation of both cues, no floors
 PAPER_CUES = {"pixel_cue": "l1_dssim", "feature_upsample": 1.0, "pixel_quantile": 1.0, "pixel_floor": 0.0,
               "feature_floor": 0.0}
-#: the paper's masks and refinement: m > 0.5, a fixed 3000 steps after the round
-PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000}
+#: the paper's masks and refinement: m > 0.5, a fixed 3000 steps after the round, uniform draws
+PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "reservoir_views": 0, "refine_block_views": 0}
 #: this project's masks and refinement (chosen on the dev and real suites together, README)
 OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "refine_steps": None, "refine_steps_per_view": 25}
 

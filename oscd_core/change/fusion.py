@@ -9,8 +9,9 @@ Two interchangeable paths compute L_SSF and ∂L/∂d at a view:
   back-propagate through the rasteriser.
 Adam (explicit, so its state lives in the picklable `ChangeState`) updates d.
 Schedules: `fuse_frame` (online: n_iter steps, each on the current frame with
-probability 1/3, else a uniformly drawn frame of [0, k]), `optimise` (uniform over
-all frames: post-refinement and offline mode).
+probability 1/3, else a uniformly drawn frame of [0, k], from a reservoir sample of
+the views once the round outgrows it), `optimise` (uniform over all frames, in random
+blocks of views for long rounds: post-refinement and offline mode).
 """
 
 from __future__ import annotations
@@ -100,10 +101,15 @@ def fusion_step(state: ChangeState, i: int, path: str | None = None, backend: st
 
 
 def sample_online_view(state: ChangeState, k: int | None = None) -> int:
-    """Current frame k with probability `current_frame_prob`, else uniform over [0, k]."""
+    """Current frame k with probability `current_frame_prob`, else uniform over [0, k]: over
+    the state's reservoir of views when it has one (a uniform sample of [0, k]; the same
+    draws as over [0, k] while the round is no longer than the reservoir)."""
     k = len(state.views) - 1 if k is None else k
     if state.rng.random() < state.config.current_frame_prob:
         return k
+    res = state.reservoir
+    if res and len(state.views) == k + 1:
+        return res[int(state.rng.integers(0, len(res)))]
     return int(state.rng.integers(0, k + 1))
 
 
@@ -139,9 +145,26 @@ def _peek_online_draws(state: ChangeState, k: int, n: int) -> list[int]:
         state.rng = saved
 
 
+def _block_draws(state: ChangeState, steps: int, block: int) -> list[int]:
+    """`steps` draws visiting the views in random blocks of at most `block` views: every
+    block gets steps in proportion to its size, drawn uniformly within it (each view is
+    drawn steps/len(views) times on average, as with uniform draws)."""
+    n = len(state.views)
+    order = state.rng.permutation(n)
+    blocks = [order[i:i + block] for i in range(0, n, block)]
+    idx, done = [], 0
+    for b, members in enumerate(blocks):
+        take = steps - done if b == len(blocks) - 1 else int(round(steps * len(members) / n))
+        idx += [int(members[j]) for j in state.rng.integers(0, len(members), take)]
+        done += take
+    return idx
+
+
 def optimise(state: ChangeState, steps: int, path: str | None = None, backend: str = "torch",
              progress: str | None = None) -> list[float]:
-    """`steps` Adam steps, each on a uniformly drawn view (post-refinement, offline mode)."""
+    """`steps` Adam steps, each on a uniformly drawn view (post-refinement, offline mode);
+    a round longer than `refine_block_views` is visited in random blocks of views, so that
+    a spilled round reads each view once per pass instead of once per step."""
     if not state.views or steps <= 0:
         return []
     losses = []
@@ -149,8 +172,14 @@ def optimise(state: ChangeState, steps: int, path: str | None = None, backend: s
     cache = state.cache
     window = 8 if cache is None or cache.capacity <= 0 else max(1, cache.capacity // 4)
     spilling = cache is not None and cache.folder is not None
+    block = state.config.refine_block_views
+    planned = _block_draws(state, steps, block) if 0 < block < len(state.views) else None
 
     def draw(n: int) -> list[int]:
+        if planned is not None:
+            out = planned[:n]
+            del planned[:n]
+            return out
         return [int(state.rng.integers(0, len(state.views))) for _ in range(n)]
 
     # the draws run a window ahead of the steps (the same RNG calls in the same order: no step

@@ -174,6 +174,7 @@ class ChangeState:
     views: list[ChangeView] = field(default_factory=list)
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
     cache: ViewCache | None = None    # the hot views in RAM, the others spilled (`spill`)
+    reservoir: list[int] = field(default_factory=list)   # the views online draws come from (`reservoir_views`)
 
     @classmethod
     def create(cls, gaussians: Gaussians, config: FusionConfig | None = None) -> "ChangeState":
@@ -185,7 +186,25 @@ class ChangeState:
                    ViewCache(cfg.hot_views, cfg.scratch_dir))
 
     def add_view(self, view: ChangeView) -> None:
-        """Append a view; a new one joins this state's `ViewCache` (spilled when it grows cold)."""
+        """Append a view; a new one joins this state's `ViewCache` (spilled when it grows cold)
+        and the reservoir of online draws (reservoir sampling: once full, view k replaces a
+        random member with probability size/(k+1), so the members stay a uniform sample)."""
+        k = len(self.views)
+        size = self.config.reservoir_views
+        if size > 0:
+            if len(self.reservoir) < size:
+                self.reservoir.append(k)
+            else:
+                j = int(self.rng.integers(0, k + 1))
+                out = [k - 1] if k - 1 not in self.reservoir else []
+                if j < size:
+                    out.append(self.reservoir[j])
+                    self.reservoir[j] = k
+                # views no online draw will come back to leave RAM first (before the new one
+                # joins, so the LRU does not evict a member of the reservoir)
+                for i in set(out) - set(self.reservoir):
+                    if self.views[i]._cache is not None:
+                        self.views[i]._cache.release(self.views[i])
         if view._cache is None:
             if self.cache is None:
                 self.cache = ViewCache(self.config.hot_views, self.config.scratch_dir)
@@ -227,7 +246,8 @@ class ChangeState:
         import copy
 
         return ChangeState(self.geometry, self.config.model_copy(), self.d.clone(), self.exp_avg.clone(),
-                           self.exp_avg_sq.clone(), self.step, list(self.views), copy.deepcopy(self.rng), self.cache)
+                           self.exp_avg_sq.clone(), self.step, list(self.views), copy.deepcopy(self.rng), self.cache,
+                           list(self.reservoir))
 
     def reset(self) -> None:
         """Forget the optimisation (d and Adam moments to zero); keep the views."""

@@ -101,6 +101,12 @@ class ViewCache:
                 _, old = self._hot.popitem(last=False)
                 self._evict(old)
 
+    def release(self, view: "ChangeView") -> None:
+        """Spill `view` now (it will not be drawn soon), before the LRU would evict a view
+        that will be; no-op without a capacity or when it is not hot."""
+        if self.capacity > 0 and self._hot.pop(view._key, None) is not None:
+            self._evict(view)
+
     @property
     def n_hot(self) -> int:
         return len(self._hot)
