@@ -104,10 +104,6 @@ class FusionConfig(BaseModel):
     path: Literal["sparse", "autograd"] = Field("sparse", description="sparse blending weights or the rasteriser")
     min_weight: float = Field(1e-3, description="blending weights below this are dropped from W_view")
     seed: int = 0
-
-    def refinement_steps(self, n_views: int) -> int:
-        """The post-refinement budget of a round of `n_views` views."""
-        return self.refine_steps if self.refine_steps is not None else self.refine_steps_per_view * n_views
     hot_views: int = Field(32, ge=0, description="views whose cue and sparse weights stay in RAM (least recently "
                            "used out first); the others are spilled to a scratch folder and read back when drawn, "
                            "so a round's memory does not grow with its length (0: all in RAM)")
@@ -122,6 +118,10 @@ class FusionConfig(BaseModel):
                                     "rounds of at most this many views draw uniformly as before; 0: always uniform")
     scratch_dir: str | None = Field(None, description="where the per-round scratch folders of spilled views go "
                                     "(None: $OSCD_SCRATCH, else the system temporary folder)")
+
+    def refinement_steps(self, n_views: int) -> int:
+        """The post-refinement budget of a round of `n_views` views."""
+        return self.refine_steps if self.refine_steps is not None else self.refine_steps_per_view * n_views
 
 
 class BaselineConfig(BaseModel):
