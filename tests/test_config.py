@@ -31,6 +31,7 @@ def test_presets_state_their_resolved_values():
     pf, ours = ChangeConfig.preset("paper").fusion, ChangeConfig.preset("cpu").fusion
     assert (pf.mask_rule, pf.refinement_steps(4), pf.refinement_steps(25)) == ("fused", 3000, 3000)
     assert ours.mask_rule == "fused_cue" and ours.refinement_steps(4) == 4 * ours.refine_steps_per_view
+    assert ours.offline_budget(4) == 4 * (ours.n_iter + ours.refine_steps_per_view) and pf.offline_budget(4) == 3000
     assert ChangeConfig.preset("gpu").fusion.model_dump(exclude={"path"}) == ours.model_dump(exclude={"path"})
     with pytest.raises(InputError, match="unknown change-detection preset"):
         ChangeConfig.preset("turbo")

@@ -139,7 +139,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         cache: Path = typer.Option(Path("out/bench_detect_cache"), "--cache", help="per-scene reference cache"),
         refine_steps: Optional[int] = typer.Option(None, "--refine-steps", help="post-refinement steps (default: "
                                                    "the preset's budget per view)"),
-        offline_steps: int = typer.Option(3000, "--offline-steps"),
+        offline_steps: Optional[int] = typer.Option(None, "--offline-steps", help="offline mode's steps (default: "
+                                                    "the preset's)"),
         speed_steps: int = typer.Option(8, "--speed-steps", help="fusion steps timed on both paths"),
         train_iters: Optional[int] = typer.Option(None, "--train-iters", help="shorter 3DGS schedule (iterations)"),
         init_scale: Optional[float] = typer.Option(None, "--init-scale", help="initial Gaussian size factor"),

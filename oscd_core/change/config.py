@@ -100,7 +100,9 @@ class FusionConfig(BaseModel):
                                        "gradient keeps climbing: a budget that does not grow with the views "
                                        "(3000 steps for 4 photos) spreads changes over whole Gaussians and "
                                        "surfaces; measured on the dev and real suites (README)")
-    offline_steps: int = Field(3000, description="offline mode: joint steps over all frames")
+    offline_steps: int | None = Field(3000, description="offline mode: joint steps over all frames (None: the "
+                                      "online round's and its refinement's budget, (n_iter + "
+                                      "refine_steps_per_view) × the views)")
     path: Literal["sparse", "autograd"] = Field("sparse", description="sparse blending weights or the rasteriser")
     min_weight: float = Field(1e-3, description="blending weights below this are dropped from W_view")
     seed: int = 0
@@ -122,6 +124,11 @@ class FusionConfig(BaseModel):
     def refinement_steps(self, n_views: int) -> int:
         """The post-refinement budget of a round of `n_views` views."""
         return self.refine_steps if self.refine_steps is not None else self.refine_steps_per_view * n_views
+
+    def offline_budget(self, n_views: int) -> int:
+        """The offline mode's steps for `n_views` views."""
+        return self.offline_steps if self.offline_steps is not None else \
+            (self.n_iter + self.refine_steps_per_view) * n_views
 
 
 class BaselineConfig(BaseModel):
@@ -163,9 +170,11 @@ class ChangeConfig(BaseModel):
 PAPER_CUES = {"pixel_cue": "l1_dssim", "feature_upsample": 1.0, "pixel_quantile": 1.0, "pixel_floor": 0.0,
               "feature_floor": 0.0}
 #: the paper's masks and refinement: m > 0.5, a fixed 3000 steps after the round, uniform draws
-PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "reservoir_views": 0, "refine_block_views": 0}
+PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "offline_steps": 3000, "reservoir_views": 0,
+                "refine_block_views": 0}
 #: this project's masks and refinement (chosen on the dev and real suites together, README)
-OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "refine_steps": None, "refine_steps_per_view": 25}
+OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "refine_steps": None, "refine_steps_per_view": 25,
+              "offline_steps": None}
 
 CHANGE_PRESETS: dict[str, dict] = {
     # 2-core CPU (the default): frames up to 640 px (the 320x240 dev suite at full size), the

@@ -258,13 +258,13 @@ def detect_offline(reference, pose_index, frames: Iterable[Frame], config: Chang
                    steps: int | None = None, poses: dict[str, Camera] | None = None,
                    detector: OnlineDetector | None = None) -> tuple[list[FrameResult], dict[str, np.ndarray]]:
     """Offline mode: localise and compute cues of all frames first, then optimise all of
-    them jointly (`fusion.offline_steps`, uniform sampling). Returns (per-frame results
+    them jointly (`fusion.offline_budget`, uniform sampling). Returns (per-frame results
     without masks, masks by frame name)."""
     det = detector or OnlineDetector(reference, pose_index, config)
     results = [det.process(f, None if poses is None else poses.get(f.name), n_iter=0) for f in frames]
     for r in results:
         r.mask = None
-    n = det.config.fusion.offline_steps if steps is None else steps
+    n = det.config.fusion.offline_budget(len(det.state.views)) if steps is None else steps
     optimise(det.state, n, progress="offline fusion")
     return results, det.state.masks()
 

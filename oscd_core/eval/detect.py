@@ -154,7 +154,7 @@ def time_fusion(state: ChangeState, n_steps: int, backend: str) -> tuple[float, 
 
 
 def bench_scene(scene: str | Path, cache: str | Path, config: ChangeConfig, train: TrainConfig,
-                refine_steps: int | None = None, offline_steps: int = 3000, speed_steps: int = 8) -> dict:
+                refine_steps: int | None = None, offline_steps: int | None = None, speed_steps: int = 8) -> dict:
     """One scene of the change-detection benchmark (GT poses of the reference, GT masks).
     The reference is cached in `cache/<scene name>`."""
     scene = Path(scene)
@@ -199,7 +199,8 @@ def bench_scene(scene: str | Path, cache: str | Path, config: ChangeConfig, trai
     off = ChangeState.create(det.gaussians, config.fusion)
     off.views = list(state0.views)
     t0 = time.perf_counter()
-    optimise(off, offline_steps, progress="offline fusion")
+    optimise(off, config.fusion.offline_budget(len(off.views)) if offline_steps is None else offline_steps,
+             progress="offline fusion")
     out["offline"] = scores(off.masks(), gt)
     out["offline_s"] = time.perf_counter() - t0
     cams = {r.name: r.camera for r in ok}
