@@ -1,9 +1,10 @@
 """`oscd bench update` (`oscd_core.eval.update`; issue 11): parse the options, print the
 table, write the JSON.
 
-The reference of each scene comes from `--cache DIR/<scene>/reference.ply` (the detect
-bench's cache: `oscd bench detect --cache DIR` trains it there once); a scene without one
-gets it trained there first. `--set KEY=VALUE` (repeatable) overrides our update preset
+The reference of each scene comes from `--reference-cache DIR/<scene>/reference.ply`
+(default: `--cache`; the detect bench's cache, where `oscd bench detect --cache DIR`
+trains it once), read only; a scene without one gets it trained into `--cache` first.
+Method (b)'s from-scratch 3DGS is kept in `--cache DIR/<scene>/` by its settings' hash. `--set KEY=VALUE` (repeatable) overrides our update preset
 (e.g. `--set global_iterations=200 --set replay_weight=1.0`).
 """
 
@@ -50,14 +51,15 @@ def print_table(doc: dict) -> None:
                        + (f"{fading:>10.3f}" if fading is not None else f"{'-':>10}"))
 
 
-def _reference(scene: Path, cache: Path):
+def _reference(scene: Path, cache: Path, reference_cache: Path):
     from oscd_core.change import SceneLayout
     from oscd_core.gaussians import Gaussians
     from oscd_core.recon.reference import build_reference
 
-    ply = cache / scene.name / "reference.ply"
-    if ply.is_file():
-        return Gaussians.load_ply(ply)
+    for ply in (reference_cache / scene.name / "reference.ply", cache / scene.name / "reference.ply"):
+        if ply.is_file():
+            log.info("bench update: reference of %s from %s", scene.name, ply)
+            return Gaussians.load_ply(ply)
     layout = SceneLayout.from_dir(scene)
     ref, _ = build_reference(layout.reference_images, cache / scene.name, layout.reference_model)
     return ref.gaussians
@@ -73,7 +75,12 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         scene: Optional[list[Path]] = typer.Option(None, "--scene", help="scene folder(s) instead of the suite"),
         limit: Optional[int] = typer.Option(None, "--limit", help="only the first N scenes of the suite"),
         cache: Path = typer.Option(Path("out/bench_detect_cache"), "--cache",
-                                   help="per-scene reference cache (the detect bench's); scratch runs kept there"),
+                                   help="per-scene cache: the from-scratch runs (and references trained here)"),
+        reference_cache: Optional[Path] = typer.Option(None, "--reference-cache",
+                                                       help="read-only per-scene references (DIR/<scene>/reference.ply, "
+                                                            "e.g. the detect bench's cache); default: --cache"),
+        threads: Optional[int] = typer.Option(None, "--threads", help="torch CPU threads (default: torch's)"),
+        progress: bool = typer.Option(True, "--progress/--no-progress", help="progress bars of the training runs"),
         preset: str = typer.Option("cpu", "--preset", help="our update's preset: cpu or gpu"),
         train_preset: str = typer.Option("cpu", "--train-preset", help="3DGS preset of the from-scratch baseline"),
         sets: Optional[list[str]] = typer.Option(None, "--set", help="our update's setting KEY=VALUE (repeatable)"),
@@ -84,6 +91,10 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         from oscd_core.eval.update import benchmark_update_scene, mean_update_scores
         from oscd_core.update import UpdateConfig
 
+        import torch
+
+        if threads:
+            torch.set_num_threads(threads)
         ours = apply_overrides(UpdateConfig.preset(preset), parse_assignments(sets))   # fails before any scene
         scenes = suite_scenes(scene, suite, limit)
         rows: dict[str, dict] = {}
@@ -97,9 +108,10 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
 
         for sc in scenes:
             typer.echo(f"scene {sc.name} ...", err=True)
-            ref = _reference(sc, cache)
+            ref = _reference(sc, cache, reference_cache or cache)
             rows[sc.name] = benchmark_update_scene(sc, ref, train_preset, {"paper": "paper", "ours": ours},
-                                                   with_lpips=not no_lpips, cache_dir=cache / sc.name)
+                                                   with_lpips=not no_lpips, cache_dir=cache / sc.name,
+                                                   progress=progress)
             write()
         if not scenes:
             write()

@@ -121,8 +121,10 @@ def _scratch(frames, model, tcfg: TrainConfig, cache_dir, progress: bool) -> tup
     key = "scratch_" + hashlib.sha256((tcfg.model_dump_json() + str(len(frames))).encode()).hexdigest()[:12]
     ply = json_path = None
     if cache_dir is not None:
+        Path(cache_dir).mkdir(parents=True, exist_ok=True)
         ply, json_path = Path(cache_dir) / f"{key}.ply", Path(cache_dir) / f"{key}.json"
         if ply.is_file() and json_path.is_file():
+            log.info("bench update: from-scratch 3DGS from the cache %s", ply)
             return Gaussians.load_ply(ply), float(json.loads(json_path.read_text())["seconds"])
     t0 = time.perf_counter()
     res = train_reference([f for f, _ in frames], [c for _, c in frames], model.points, model.colors, tcfg,
@@ -141,8 +143,9 @@ def benchmark_update_scene(scene: str | Path, reference: Gaussians, train_preset
                            progress: bool = False) -> dict:
     """(a)–(d) of the protocol on one scene; returns {method: {metric: value}, "fading_db":
     {method: dB}, "n_train", "n_heldout", "n_fading_pixels", "update": {method: info}}.
-    cache_dir: keeps method (b)'s Gaussians and seconds there (`scratch.ply`, `scratch.json`)
-    so a re-run trains from scratch only once per scene and training preset."""
+    cache_dir: keeps method (b)'s Gaussians and seconds there (`scratch_<hash>.ply` / `.json`,
+    hashed over the training settings and the frame count) so a re-run trains from scratch
+    only once per scene and training preset."""
     layout = SceneLayout.from_dir(scene)
     tcfg = TrainConfig.preset(train_preset) if isinstance(train_preset, str) else train_preset
     tcfg = tcfg.model_copy(update={"holdout_every": 0})
