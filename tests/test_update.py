@@ -217,3 +217,24 @@ def test_benchmark_mean_has_the_documented_shape():
     mean = mean_update_scores(scenes)
     assert set(mean) == {"reference", "scratch", "paper", "ours", "fading_db"}
     assert mean["ours"]["psnr"] == 2.0 and mean["ours"]["lpips"] == 1.0 and mean["fading_db"]["ours"] == 0.1
+
+
+def test_colour_transfer_follows_a_light_change_without_touching_geometry():
+    from oscd_core.update.optimise import transfer_colors
+
+    rng = np.random.default_rng(1)
+    g = ground(rng)
+    g.ids = torch.arange(len(g))
+    cams = ring_cameras(4)
+    with torch.no_grad():
+        outs = [rasterize(g, c, backend="numba") for c in cams]
+        targets = [(0.8 * o.color + 0.05 * o.alpha[..., None]).clamp(0, 1) for o in outs]   # dimmer, bluish-grey
+    keep = [np.ones((c.height, c.width), bool) for c in cams]
+    cfg = UpdateConfig.preset("cpu", color_transfer_passes=2)
+    out = transfer_colors(g, torch.ones(len(g), dtype=torch.bool), targets, cams, keep, cfg)
+    for name in GEOMETRY:
+        assert torch.equal(getattr(out, name), getattr(g, name)), name
+    with torch.no_grad():
+        before = np.mean([psnr(rasterize(g, c, backend="numba").color.numpy(), t.numpy()) for c, t in zip(cams, targets)])
+        after = np.mean([psnr(rasterize(out, c, backend="numba").color.numpy(), t.numpy()) for c, t in zip(cams, targets)])
+    assert after > before + 10.0

@@ -22,6 +22,9 @@ class UpdateConfig(BaseModel):
     # --- 1. masks
     dilate_px: int = Field(23, description="ellipse kernel (px) that dilates masks into reconstruction targets")
     erode_px: int = Field(5, description="ellipse kernel (px) that erodes masks for removal decisions (0: none)")
+    kernel_side: int = Field(0, description="longer image side at which the two kernels have their stated size; "
+                                            "at a smaller working size they shrink in proportion (odd, ≥ 3); "
+                                            "0: the stated pixels at every size")
     # --- 2. new geometry
     max_side: int = Field(320, description="frames are processed at most this large (longer side)")
     triangulate: bool = Field(True, description="seed new Gaussians from XFeat matches inside the dilated masks")
@@ -39,6 +42,10 @@ class UpdateConfig(BaseModel):
     new_init_scale: float = Field(0.5, description="initial size × mean distance to 3 neighbours")
     # --- 3. selective reconstruction
     selective_iterations: int = Field(300, description="training steps of the new Gaussians alone on I·dilate(M)")
+    selective_background: Literal["black", "reference"] = Field(
+        "black", description="what the new Gaussians are composited over in the selective reconstruction: "
+                             "'black' against I·dilate(M) (the official code), 'reference' = the reference's "
+                             "colour-matched render (selective.py)")
     selective_max_gaussians: int = Field(20_000, description="densification cap of the new Gaussians")
     densify_every: int = 50
     densify_from: int = 50
@@ -73,6 +80,13 @@ class UpdateConfig(BaseModel):
     opacity_reset_at: int = Field(0, description="global step of the one opacity reset (0: none)")
     exposure_model: bool = Field(True, description="a round colour gain + bias (baked into the seen Gaussians at "
                                                    "the end) and a per-image one (exposure flicker, dropped)")
+    lr_color: float = Field(2.5e-3, description="learning rate of the SH colour (DC; higher bands ÷ 20) in the "
+                                                "global optimisation (3DGS's own: 2.5e-3)")
+    color_transfer_passes: int = Field(0, description="passes of the backward-free colour transfer of the kept "
+                                                      "Gaussians to the round's images before the global optimisation "
+                                                      "(optimise.transfer_colors; 0: none)")
+    color_transfer_prior: float = Field(1.0, description="colour transfer: pixels' worth of weight that damps the "
+                                                         "step of rarely seen Gaussians")
     lr_exposure: float = Field(1e-3, description="learning rate of the per-image gain + bias")
     lr_round_lighting: float = Field(1e-2, description="learning rate of the round's (and replay's) gain + bias")
     replay_every: int = Field(4, description="every k-th global step also replays a reference view (0: no replay)")

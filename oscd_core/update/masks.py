@@ -35,6 +35,16 @@ def erode_mask(mask: np.ndarray, size: int) -> np.ndarray:
     return cv2.erode(m.astype(np.uint8), _ellipse(size), borderValue=1) > 0
 
 
-def update_masks(mask: np.ndarray, dilate_px: int, erode_px: int) -> tuple[np.ndarray, np.ndarray]:
-    """(dilated, eroded) of one refined mask."""
-    return dilate_mask(mask, dilate_px), erode_mask(mask, erode_px)
+def scaled_kernel(size: int, side: int, kernel_side: int) -> int:
+    """A kernel of `size` px stated at a `kernel_side`-px image, at a `side`-px image
+    (odd, at least 3; unchanged where kernel_side is 0 or size ≤ 1)."""
+    if kernel_side <= 0 or size <= 1 or side >= kernel_side:
+        return size
+    return max(3, int(round(size * side / kernel_side)) | 1)
+
+
+def update_masks(mask: np.ndarray, dilate_px: int, erode_px: int, kernel_side: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(dilated, eroded) of one refined mask (kernels scaled to its size, `scaled_kernel`)."""
+    side = max(np.shape(mask))
+    return (dilate_mask(mask, scaled_kernel(dilate_px, side, kernel_side)),
+            erode_mask(mask, scaled_kernel(erode_px, side, kernel_side)))

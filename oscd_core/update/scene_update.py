@@ -24,10 +24,10 @@ from ..recon.train import resize_view
 from ..render import rasterize
 from .config import UpdateConfig
 from .masks import resize_mask, update_masks
-from .optimise import changed_region, optimise_merged, replay_views
+from .optimise import changed_region, optimise_merged, replay_views, transfer_colors
 from .removal import select_removed
 from .seed import seed_new_geometry
-from .selective import new_gaussians, reconstruct_selected
+from .selective import match_colors, new_gaussians, reconstruct_selected
 
 log = logging.getLogger(__name__)
 
@@ -102,7 +102,7 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
     raw, dil, ero = [], [], []
     for (img, cam), m in zip(data, masks):
         m = np.zeros((cam.height, cam.width), bool) if m is None else resize_mask(m, cam.width, cam.height)
-        d, e = update_masks(m, cfg.dilate_px, cfg.erode_px)
+        d, e = update_masks(m, cfg.dilate_px, cfg.erode_px, cfg.kernel_side)
         raw.append(m)
         dil.append(d)
         ero.append(e)
@@ -118,11 +118,12 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
     # 2. seed points of the new geometry
     t1 = time.perf_counter()
     with torch.no_grad():
-        ref_depth = []
+        ref_depth, ref_color = [], []
         for cam in cams:
             out = rasterize(reference, cam, backend=cfg.backend)
             d = out.depth / out.alpha.clamp_min(1e-6)
             ref_depth.append(torch.where(out.alpha > 0.5, d, torch.full_like(d, float("nan"))).numpy())
+            ref_color.append(out.color.clamp(0, 1))
     np_images = [im.numpy() for im in images]
     seeds = seed_new_geometry(np_images, cams, dil, ref_depth, cfg)
     t["seed"] = time.perf_counter() - t1
@@ -132,8 +133,11 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
     degree = reference.sh_degree
     if len(seeds):
         new = new_gaussians(seeds.points, seeds.colors, degree, nid, cfg)
+        backgrounds = None
+        if cfg.selective_background == "reference":
+            backgrounds = [match_colors(c, im, torch.from_numpy(~m)) for c, im, m in zip(ref_color, images, dil)]
         new, nid = reconstruct_selected(new, images, [torch.from_numpy(m) for m in dil], cams, extent, cfg,
-                                        nid + len(new), progress)
+                                        nid + len(new), progress, backgrounds)
         nid = max(nid, new.next_id())
     else:
         new = reference.select(torch.zeros(len(reference), dtype=torch.bool))
@@ -156,6 +160,10 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
         changed_ref[~removed] = active[:len(kept)]
         work = [c.scaled(min(1.0, cfg.max_side / max(c.width, c.height))) for c in reference_cameras]
         replay = replay_views(reference, changed_ref, new, work, cfg)
+    if cfg.adapt_color and cfg.color_transfer_passes > 0:
+        rows = torch.zeros(len(merged), dtype=torch.bool)
+        rows[:len(kept)] = True
+        merged = transfer_colors(merged, rows, images, cams, [~m for m in dil], cfg)
     t["merge"] = time.perf_counter() - t1
     t1 = time.perf_counter()
     result, nid, _ = optimise_merged(merged, active, images, cams, extent, cfg, nid, replay, progress)
