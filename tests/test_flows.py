@@ -260,8 +260,8 @@ def test_update_stage_commits_the_splat_round_2_reads_it_and_stops_reflagging_ro
     stale_plain, _ = _round2_stale_rate(plain, update=False)
     print(f"stale-change rate of round 2: {rate:.4f} with the update, {stale_plain:.4f} without")
     assert stale_plain > 0.01
-    if rate >= stale_plain:   # the issue's target, not met at the tests' tiny settings (README, measured figures)
-        pytest.xfail(f"stale-change rate with the update {rate:.4f} ≥ without {stale_plain:.4f}")
+    # with the update round 2 no longer re-flags round 1's changes (the issue's target: ≤ 1 % of pixels)
+    assert rate < stale_plain and rate <= 0.01
 
 
 def test_failed_update_rerun_skips_detection(tmp_path, monkeypatch):

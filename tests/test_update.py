@@ -14,7 +14,7 @@ from oscd_core.gaussians import Gaussians, rgb_to_sh
 from oscd_core.metrics import psnr
 from oscd_core.render import blend_weights, rasterize
 from oscd_core.update import UpdateConfig, update_scene
-from oscd_core.update.masks import dilate_mask, erode_mask, update_masks
+from oscd_core.update.masks import dilate_mask, erode_mask, scaled_kernel, update_masks
 from oscd_core.update.removal import select_removed
 from oscd_core.update.seed import seed_new_geometry
 
@@ -96,7 +96,7 @@ def scene():
             "cams": cams, "behind_a": occluded}
 
 
-CONFIG = UpdateConfig.preset("cpu", dilate_px=7, erode_px=5, selective_iterations=150, global_iterations=40,
+CONFIG = UpdateConfig.preset("cpu", dilate_px=7, erode_px=5, kernel_side=0, selective_iterations=150, global_iterations=40,
                              max_new_points=1500)
 
 
@@ -116,6 +116,11 @@ def test_masks_dilate_for_targets_and_erode_for_removal():
     assert d.sum() > m.sum() > e.sum() > 0 and (d >= m).all() and (e <= m).all()
     assert d[30, 39 + 11] and not d[30, 39 + 12]           # 23×23 ellipse: radius 11
     assert (dilate_mask(m, 1) == m).all() and (erode_mask(m, 0) == m).all()
+    # kernels stated at a 640-px side shrink with the working size (odd, at least 3)
+    assert [scaled_kernel(23, s, 640) for s in (1008, 640, 320, 160)] == [23, 23, 13, 7]
+    assert scaled_kernel(5, 160, 640) == 3 and scaled_kernel(23, 160, 0) == 23
+    d_small, _ = update_masks(m, 23, 5, kernel_side=640)
+    assert m.sum() < d_small.sum() < d.sum()
 
 
 def test_seed_points_lie_in_the_changed_volumes(scene):

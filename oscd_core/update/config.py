@@ -1,9 +1,11 @@
 """Settings of the change-guided scene update (METHOD.md §5), with named presets.
 
-`cpu`: this project's 2-core machines (numba rasteriser, short schedules, our rules);
+`cpu`: this project's 2-core machines (numba rasteriser, short schedules, our rules:
+mask kernels scaled to the working size, new Gaussians trained over the reference's render);
 `gpu`: the same rules with the paper's iteration counts on CUDA; `paper`: the official
 code's rules (removal by any weight ≥ 1/255 at > 1 changed pixel, every Gaussian's
-opacity reset, colours of all Gaussians adapt, no replay, no exposure model) at the
+opacity reset, colours of all Gaussians adapt, no replay, no exposure model, 23-px
+kernels at every size, new Gaussians trained over black on I·dilate(M)) at the
 `cpu` schedule, so the benchmark compares rules and not budgets.
 """
 
@@ -22,9 +24,10 @@ class UpdateConfig(BaseModel):
     # --- 1. masks
     dilate_px: int = Field(23, description="ellipse kernel (px) that dilates masks into reconstruction targets")
     erode_px: int = Field(5, description="ellipse kernel (px) that erodes masks for removal decisions (0: none)")
-    kernel_side: int = Field(0, description="longer image side at which the two kernels have their stated size; "
-                                            "at a smaller working size they shrink in proportion (odd, ≥ 3); "
-                                            "0: the stated pixels at every size")
+    kernel_side: int = Field(640, description="longer image side at which the two kernels have their stated size; "
+                                              "at a smaller working size they shrink in proportion (odd, ≥ 3: "
+                                              "23 px at 640 is 13 px at 320 and 7 px at 160); 0: the stated "
+                                              "pixels at every size (the official code)")
     # --- 2. new geometry
     max_side: int = Field(320, description="frames are processed at most this large (longer side)")
     triangulate: bool = Field(True, description="seed new Gaussians from XFeat matches inside the dilated masks")
@@ -43,7 +46,7 @@ class UpdateConfig(BaseModel):
     # --- 3. selective reconstruction
     selective_iterations: int = Field(300, description="training steps of the new Gaussians alone on I·dilate(M)")
     selective_background: Literal["black", "reference"] = Field(
-        "black", description="what the new Gaussians are composited over in the selective reconstruction: "
+        "reference", description="what the new Gaussians are composited over in the selective reconstruction: "
                              "'black' against I·dilate(M) (the official code), 'reference' = the reference's "
                              "colour-matched render (selective.py)")
     selective_max_gaussians: int = Field(20_000, description="densification cap of the new Gaussians")
@@ -112,7 +115,7 @@ UPDATE_PRESETS: dict[str, dict] = {
             "densify_every": 100, "densify_from": 100, "feature_preset": "gpu", "backend": "gsplat",
             "device": "cuda"},
     # the official code's rules at the `cpu` schedule (the benchmark's method (c))
-    "paper": {"removal_rule": "paper", "erode_px": 0, "freeze_unchanged": False, "reset_all_opacity": True, "opacity_reset_at": 50,
+    "paper": {"removal_rule": "paper", "erode_px": 0, "kernel_side": 0, "selective_background": "black", "freeze_unchanged": False, "reset_all_opacity": True, "opacity_reset_at": 50,
               "exposure_model": False, "replay_every": 0,
               "learn_new_positions": False},
 }
