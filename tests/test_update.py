@@ -14,7 +14,7 @@ from oscd_core.gaussians import Gaussians, rgb_to_sh
 from oscd_core.metrics import psnr
 from oscd_core.render import blend_weights, rasterize
 from oscd_core.update import UpdateConfig, update_scene
-from oscd_core.update.masks import dilate_mask, erode_mask, update_masks
+from oscd_core.update.masks import dilate_mask, erode_mask, scaled_kernel, update_masks
 from oscd_core.update.removal import select_removed
 from oscd_core.update.seed import seed_new_geometry
 
@@ -96,7 +96,7 @@ def scene():
             "cams": cams, "behind_a": occluded}
 
 
-CONFIG = UpdateConfig.preset("cpu", dilate_px=7, erode_px=5, selective_iterations=150, global_iterations=40,
+CONFIG = UpdateConfig.preset("cpu", dilate_px=7, erode_px=5, kernel_side=0, selective_iterations=150, global_iterations=40,
                              max_new_points=1500)
 
 
@@ -116,6 +116,11 @@ def test_masks_dilate_for_targets_and_erode_for_removal():
     assert d.sum() > m.sum() > e.sum() > 0 and (d >= m).all() and (e <= m).all()
     assert d[30, 39 + 11] and not d[30, 39 + 12]           # 23×23 ellipse: radius 11
     assert (dilate_mask(m, 1) == m).all() and (erode_mask(m, 0) == m).all()
+    # kernels stated at a 640-px side shrink with the working size (odd, at least 3)
+    assert [scaled_kernel(23, s, 640) for s in (1008, 640, 320, 160)] == [23, 23, 13, 7]
+    assert scaled_kernel(5, 160, 640) == 3 and scaled_kernel(23, 160, 0) == 23
+    d_small, _ = update_masks(m, 23, 5, kernel_side=640)
+    assert m.sum() < d_small.sum() < d.sum()
 
 
 def test_seed_points_lie_in_the_changed_volumes(scene):
@@ -217,3 +222,24 @@ def test_benchmark_mean_has_the_documented_shape():
     mean = mean_update_scores(scenes)
     assert set(mean) == {"reference", "scratch", "paper", "ours", "fading_db"}
     assert mean["ours"]["psnr"] == 2.0 and mean["ours"]["lpips"] == 1.0 and mean["fading_db"]["ours"] == 0.1
+
+
+def test_colour_transfer_follows_a_light_change_without_touching_geometry():
+    from oscd_core.update.optimise import transfer_colors
+
+    rng = np.random.default_rng(1)
+    g = ground(rng)
+    g.ids = torch.arange(len(g))
+    cams = ring_cameras(4)
+    with torch.no_grad():
+        outs = [rasterize(g, c, backend="numba") for c in cams]
+        targets = [(0.8 * o.color + 0.05 * o.alpha[..., None]).clamp(0, 1) for o in outs]   # dimmer, bluish-grey
+    keep = [np.ones((c.height, c.width), bool) for c in cams]
+    cfg = UpdateConfig.preset("cpu", color_transfer_passes=2)
+    out = transfer_colors(g, torch.ones(len(g), dtype=torch.bool), targets, cams, keep, cfg)
+    for name in GEOMETRY:
+        assert torch.equal(getattr(out, name), getattr(g, name)), name
+    with torch.no_grad():
+        before = np.mean([psnr(rasterize(g, c, backend="numba").color.numpy(), t.numpy()) for c, t in zip(cams, targets)])
+        after = np.mean([psnr(rasterize(out, c, backend="numba").color.numpy(), t.numpy()) for c, t in zip(cams, targets)])
+    assert after > before + 10.0
