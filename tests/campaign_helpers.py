@@ -33,6 +33,11 @@ TRAIN = {"preset": "test", "iterations": 150, "max_side": 96, "densify_from": 50
          "densify_every": 50, "max_gaussians": 5000}
 CHANGE = {"preset": "cpu", "pose": {"min_inliers": 15}}
 REFINE_STEPS = 50
+# the scene update at the scale of the tiny site, for the tests of a round's plumbing (stages,
+# commits, retries, schedules, S3): the `tiny` demo preset's update (flows/demo.py), ~5x
+# faster than the default `cpu` preset; the update's own behaviour is tested at `cpu`
+UPDATE = {"preset": "cpu", "max_new_points": 500, "selective_max_gaussians": 1500, "selective_iterations": 60,
+          "global_iterations": 20}
 
 _stack = ExitStack()
 atexit.register(_stack.close)

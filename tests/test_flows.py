@@ -116,7 +116,7 @@ def test_inspection_round_watches_a_folder_being_filled(tmp_path):
     incoming.mkdir()
     feeder = _feed(images, incoming)
     out = inspection_round(ch.SITE, str(incoming), str(root), watch=True, timeout=120, gt=str(gt),
-                           change=ch.CHANGE, refine_steps=ch.REFINE_STEPS, batch_frames=4)
+                           change=ch.CHANGE, refine_steps=ch.REFINE_STEPS, batch_frames=4, update_preset=ch.UPDATE)
     feeder.join()
     assert out["round"] == 1 and out["frames"] == 6
     assert 0 <= out["f1"] <= 1 and "miou" in out
@@ -141,7 +141,8 @@ def test_failed_refinement_rerun_skips_detection(tmp_path, monkeypatch):
     root = ch.surveyed_store(tmp_path / "store")
     images, gt = ch.round_dirs(1)
     calls = ch.fail_refinement_once(monkeypatch)
-    kwargs = dict(gt=str(gt), change=ch.CHANGE, refine_steps=ch.REFINE_STEPS, batch_frames=4)
+    kwargs = dict(gt=str(gt), change=ch.CHANGE, refine_steps=ch.REFINE_STEPS, batch_frames=4,
+                  update_preset=ch.UPDATE)
     failed = inspection_round(ch.SITE, str(images), str(root), return_state=True, **kwargs)
     assert failed.is_failed() and "injected" in failed.message
     site = CampaignStore(root).site(ch.SITE)
@@ -195,7 +196,8 @@ def test_inspection_round_on_a_dask_cluster_with_a_gpu_resource(tmp_path):
     root = ch.surveyed_store(tmp_path / "store")
     images, gt = ch.round_dirs(1)
     run = inspection_round.with_options(task_runner=dask_task_runner("local", gpus=1))
-    out = run(ch.SITE, str(images), str(root), gt=str(gt), change=ch.CHANGE, refine_steps=ch.REFINE_STEPS)
+    out = run(ch.SITE, str(images), str(root), gt=str(gt), change=ch.CHANGE, refine_steps=ch.REFINE_STEPS,
+              update_preset=ch.UPDATE)
     assert out["round"] == 1 and out["frames"] == 6
     assert CampaignStore(root).site(ch.SITE).completed_rounds() == [0, 1]
 

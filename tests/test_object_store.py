@@ -274,7 +274,7 @@ def test_round_history_export_and_bytes_on_s3(s3, surveyed, tmp_path, capsys):
 
     local_root = _download(s3, tmp_path / "local")
     images, gt = ch.round_dirs(1)
-    kwargs = dict(gt=str(gt), change=ch.CHANGE, refine_steps=ch.REFINE_STEPS, batch_frames=4)
+    kwargs = dict(gt=str(gt), change=ch.CHANGE, refine_steps=ch.REFINE_STEPS, batch_frames=4, update_preset=ch.UPDATE)
     grown = {}
     for root in (ROOT, str(local_root)):
         site = CampaignStore(root).site(ch.SITE)

@@ -258,7 +258,8 @@ def test_failed_refinement_retried_in_place_with_artifacts_and_event(api, tmp_pa
     images, gt = ch.round_dirs(1)
     calls = ch.fail_refinement_once(monkeypatch)
     failed = inspection_round(ch.SITE, str(images), str(store), gt=str(gt), change=ch.CHANGE,
-                              refine_steps=ch.REFINE_STEPS, batch_frames=4, return_state=True)
+                              refine_steps=ch.REFINE_STEPS, batch_frames=4, update_preset=ch.UPDATE,
+                              return_state=True)
     assert failed.is_failed()
     run_id = str(failed.state_details.flow_run_id)
 
@@ -319,7 +320,7 @@ def test_scheduled_round_runs_on_the_server_once_per_site(api, tmp_path):
     sched = tmp_path / "schedules.json"
     sched.write_text(json.dumps([{"site": ch.SITE, "every": 4, "images": str(images), "watch": False, "gt": str(gt),
                                   "round": 1, "change": ch.CHANGE, "refine_steps": ch.REFINE_STEPS,
-                                  "batch_frames": 4}]))
+                                  "batch_frames": 4, "update_preset": ch.UPDATE}]))
     env = {**os.environ, "PREFECT_API_URL": api["api"], "PYTHONPATH": str(REPO), "PREFECT_RUNNER_POLL_FREQUENCY": "2",
            "PREFECT_LOGGING_LEVEL": "WARNING"}
     log = open(tmp_path / "serve.log", "wb")

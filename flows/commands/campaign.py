@@ -391,7 +391,8 @@ def export(site: str = typer.Argument(...), out: Optional[Path] = typer.Argument
 # serve (deployments with cron schedules), report, demo
 # ---------------------------------------------------------------------------------------
 #: optional keys of a schedule, passed to inspection_round as they are
-SCHEDULE_PARAMS = ("round", "count", "stop_marker", "change", "refine_steps", "batch_frames")
+SCHEDULE_PARAMS = ("round", "count", "stop_marker", "change", "refine_steps", "batch_frames", "update",
+                   "update_preset")
 
 
 def build_deployments(flows, root: str, schedules: list[dict]):
