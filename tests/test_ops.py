@@ -52,7 +52,7 @@ def api(tmp_path_factory):
     with open(out, "wb") as fh:
         proc = subprocess.Popen([sys.executable, "-m", "flows.cli", "server", "--port", str(port), "--store",
                                  str(home / "campaign")], cwd=REPO, env=env, stdout=fh, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+                                start_new_session=True, preexec_fn=_default_ctrl_c)
     old = os.environ.get("PREFECT_API_URL")
     try:
         def printed():
@@ -80,6 +80,12 @@ def api(tmp_path_factory):
             os.environ["PREFECT_API_URL"] = old
         _interrupt(proc)
     assert not (home / "oscd-server.json").exists()
+
+
+def _default_ctrl_c() -> None:
+    """In the child: Ctrl-C (SIGINT) takes its default action, even where pytest runs with
+    SIGINT ignored (a background job of a non-interactive shell): as in a user's terminal."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _interrupt(proc) -> None:
@@ -327,7 +333,7 @@ def test_scheduled_round_runs_on_the_server_once_per_site(api, tmp_path):
     t_serve = time.monotonic()
     proc = subprocess.Popen([sys.executable, "-m", "flows.cli", "serve", "--schedules", str(sched), "--store",
                              str(store)], cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_default_ctrl_c)
     try:
         def completed():
             done = [r for r in _runs_of(store) if r.state_name == "Completed"]
