@@ -14,18 +14,25 @@ BASELINES = ("mv3dcd", "pairwise", "nearest")
 MODULES = {"descriptors", "retrieval", "pose", "render", "cues", "fusion", "mask"}
 
 
+@pytest.fixture(scope="module")
+def bench_cache(tmp_path_factory):
+    """One --cache for both benches: the tiny site's reference (same train settings) is
+    trained once for the module; the long round's generated site goes in it too."""
+    return tmp_path_factory.mktemp("bench-cache")
+
+
 def _scores_ok(s: dict) -> bool:
     return {"miou", "f1"} <= set(s) and all(0.0 <= s[k] <= 1.0 for k in ("miou", "f1"))
 
 
 @pytest.mark.slow
-def test_bench_detect_writes_the_documented_json(tmp_path):
+def test_bench_detect_writes_the_documented_json(tmp_path, bench_cache):
     from oscd_core.synthetic import cached_site
 
     site = cached_site("tiny", 1)
     out = tmp_path / "detect.json"
     res = CliRunner().invoke(app, ["bench", "detect", "--scene", str(site), "--json", str(out),
-                                   "--cache", str(tmp_path / "cache"), "--train-preset", "test",
+                                   "--cache", str(bench_cache), "--train-preset", "test",
                                    "--train-iters", "120", "--refine-steps", "40", "--offline-steps", "40",
                                    "--speed-steps", "2"])
     assert res.exit_code == 0, res.output
@@ -52,7 +59,7 @@ def test_bench_detect_writes_the_documented_json(tmp_path):
 
 
 @pytest.mark.slow
-def test_bench_detect_long_round(tmp_path):
+def test_bench_detect_long_round(tmp_path, bench_cache):
     """`--long N`: the tiny site's round, then N frames along its path with the same changes
     (generated), views spilled beyond `fusion.hot_views`: RSS, first/last FPS, F1 of both."""
     from oscd_core.synthetic import cached_site, load_manifest
@@ -60,12 +67,12 @@ def test_bench_detect_long_round(tmp_path):
     site = cached_site("tiny", 1)
     out = tmp_path / "long.json"
     res = CliRunner().invoke(app, ["bench", "detect", "--scene", str(site), "--json", str(out), "--long", "9",
-                                   "--window", "3", "--cache", str(tmp_path / "cache"), "--train-preset", "test",
+                                   "--window", "3", "--cache", str(bench_cache), "--train-preset", "test",
                                    "--train-iters", "120", "--refine-steps", "20", "--set", "fusion.hot_views=2",
                                    "--set", "fusion.n_iter=4"])
     assert res.exit_code == 0, res.output
     r = json.loads(out.read_text())["scenes"][site.name]
-    long_site = tmp_path / "cache" / "long" / f"{site.name}_n9"
+    long_site = bench_cache / "long" / f"{site.name}_n9"
     m, m0 = load_manifest(long_site), load_manifest(site)
     assert len(m["rounds"][0]["views"]) == 9 and m["inference_views"] == 9
     assert [c["object_id"] for c in m["changes"]] == [c["object_id"] for c in m0["changes"]]
