@@ -52,7 +52,7 @@ def api(tmp_path_factory):
     with open(out, "wb") as fh:
         proc = subprocess.Popen([sys.executable, "-m", "flows.cli", "server", "--port", str(port), "--store",
                                  str(home / "campaign")], cwd=REPO, env=env, stdout=fh, stderr=subprocess.STDOUT,
-                                start_new_session=True)
+                                start_new_session=True, preexec_fn=_default_ctrl_c)
     old = os.environ.get("PREFECT_API_URL")
     try:
         def printed():
@@ -80,6 +80,12 @@ def api(tmp_path_factory):
             os.environ["PREFECT_API_URL"] = old
         _interrupt(proc)
     assert not (home / "oscd-server.json").exists()
+
+
+def _default_ctrl_c() -> None:
+    """In the child: Ctrl-C (SIGINT) takes its default action, even where pytest runs with
+    SIGINT ignored (a background job of a non-interactive shell): as in a user's terminal."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _interrupt(proc) -> None:
@@ -258,7 +264,8 @@ def test_failed_refinement_retried_in_place_with_artifacts_and_event(api, tmp_pa
     images, gt = ch.round_dirs(1)
     calls = ch.fail_refinement_once(monkeypatch)
     failed = inspection_round(ch.SITE, str(images), str(store), gt=str(gt), change=ch.CHANGE,
-                              refine_steps=ch.REFINE_STEPS, batch_frames=4, return_state=True)
+                              refine_steps=ch.REFINE_STEPS, batch_frames=4, update_preset=ch.UPDATE,
+                              return_state=True)
     assert failed.is_failed()
     run_id = str(failed.state_details.flow_run_id)
 
@@ -319,14 +326,14 @@ def test_scheduled_round_runs_on_the_server_once_per_site(api, tmp_path):
     sched = tmp_path / "schedules.json"
     sched.write_text(json.dumps([{"site": ch.SITE, "every": 4, "images": str(images), "watch": False, "gt": str(gt),
                                   "round": 1, "change": ch.CHANGE, "refine_steps": ch.REFINE_STEPS,
-                                  "batch_frames": 4}]))
+                                  "batch_frames": 4, "update_preset": ch.UPDATE}]))
     env = {**os.environ, "PREFECT_API_URL": api["api"], "PYTHONPATH": str(REPO), "PREFECT_RUNNER_POLL_FREQUENCY": "2",
            "PREFECT_LOGGING_LEVEL": "WARNING"}
     log = open(tmp_path / "serve.log", "wb")
     t_serve = time.monotonic()
     proc = subprocess.Popen([sys.executable, "-m", "flows.cli", "serve", "--schedules", str(sched), "--store",
                              str(store)], cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT,
-                            start_new_session=True)
+                            start_new_session=True, preexec_fn=_default_ctrl_c)
     try:
         def completed():
             done = [r for r in _runs_of(store) if r.state_name == "Completed"]
