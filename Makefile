@@ -26,8 +26,12 @@ browser:
 	  && apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } \
 	  || echo "chromium is not installed: the report's browser test will be skipped"
 
+# extra pytest options, e.g. PYTEST_ARGS="-n 2 --dist loadgroup" for two pytest-xdist workers (a
+# module's tests stay on one worker, the campaign modules all on the same one: tests/conftest.py)
+PYTEST_ARGS ?=
+
 test: setup browser
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
 
 demo: setup
 	$(BIN)/oscd demo
