@@ -108,27 +108,34 @@ def round1_store(dest: Path) -> Path:
     return _copy(_round1_template(), dest)
 
 
-def fail_refinement_once(monkeypatch) -> dict[str, int]:
-    """Count the online-detection calls and make the first post-refinement fail (injected);
-    returns the live counts {"detect": n, "refine": m}."""
+def fail_stage(monkeypatch, stage: str, key: str, message: str, fail) -> dict[str, int]:
+    """Count the online-detection calls and the calls of `tasks.steps.<stage>`, which
+    raises `message` (injected) on call n while `fail(n)`; returns the live counts
+    {"detect": n, key: m}."""
     from tasks import steps
 
-    calls = {"detect": 0, "refine": 0}
-    real_detect, real_refine = steps.detect_round, steps.refine_round
+    calls = {"detect": 0, key: 0}
+    real_detect, real_stage = steps.detect_round, getattr(steps, stage)
 
     def counting_detect(*a, **kw):
         calls["detect"] += 1
         return real_detect(*a, **kw)
 
-    def failing_once_refine(*a, **kw):
-        calls["refine"] += 1
-        if calls["refine"] == 1:
-            raise RuntimeError("post-refinement crashed (injected)")
-        return real_refine(*a, **kw)
+    def failing_stage(*a, **kw):
+        calls[key] += 1
+        if fail(calls[key]):
+            raise RuntimeError(f"{message} (injected)")
+        return real_stage(*a, **kw)
 
     monkeypatch.setattr(steps, "detect_round", counting_detect)
-    monkeypatch.setattr(steps, "refine_round", failing_once_refine)
+    monkeypatch.setattr(steps, stage, failing_stage)
     return calls
+
+
+def fail_refinement_once(monkeypatch) -> dict[str, int]:
+    """Count the online-detection calls and make the first post-refinement fail (injected);
+    returns the live counts {"detect": n, "refine": m}."""
+    return fail_stage(monkeypatch, "refine_round", "refine", "post-refinement crashed", lambda n: n == 1)
 
 
 def oscd(*args: str, capsys) -> tuple[int, str, str]:

@@ -277,26 +277,11 @@ def test_failed_update_rerun_skips_detection(tmp_path, monkeypatch):
     from flows.campaign import inspection_round
     from flows.commands.campaign import retry
     from storage import CampaignStore
-    from tasks import steps
 
     root = ch.surveyed_store(tmp_path / "store")
     images, gt = ch.round_dirs(1)
-    calls = {"detect": 0, "update": 0}
     failing = {"on": True}
-    real_detect, real_update = steps.detect_round, steps.update_round
-
-    def counting_detect(*a, **kw):
-        calls["detect"] += 1
-        return real_detect(*a, **kw)
-
-    def failing_update(*a, **kw):
-        calls["update"] += 1
-        if failing["on"]:
-            raise RuntimeError("scene update crashed (injected)")
-        return real_update(*a, **kw)
-
-    monkeypatch.setattr(steps, "detect_round", counting_detect)
-    monkeypatch.setattr(steps, "update_round", failing_update)
+    calls = ch.fail_stage(monkeypatch, "update_round", "update", "scene update crashed", lambda n: failing["on"])
     kwargs = dict(gt=str(gt), change=ch.CHANGE, refine_steps=ch.REFINE_STEPS, batch_frames=4)
     failed = inspection_round(ch.SITE, str(images), str(root), return_state=True, **kwargs)
     assert failed.is_failed() and "injected" in failed.message
