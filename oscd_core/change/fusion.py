@@ -16,6 +16,7 @@ blocks of views for long rounds: post-refinement and offline mode).
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 
@@ -173,13 +174,11 @@ def optimise(state: ChangeState, steps: int, path: str | None = None, backend: s
     window = 8 if cache is None or cache.capacity <= 0 else max(1, cache.capacity // 4)
     spilling = cache is not None and cache.folder is not None
     block = state.config.refine_block_views
-    planned = _block_draws(state, steps, block) if 0 < block < len(state.views) else None
+    planned = iter(_block_draws(state, steps, block)) if 0 < block < len(state.views) else None
 
     def draw(n: int) -> list[int]:
         if planned is not None:
-            out = planned[:n]
-            del planned[:n]
-            return out
+            return list(itertools.islice(planned, n))
         return [int(state.rng.integers(0, len(state.views))) for _ in range(n)]
 
     # the draws run a window ahead of the steps (the same RNG calls in the same order: no step
