@@ -529,6 +529,7 @@ def test_long_round_draws_from_a_reservoir_that_stays_in_ram(wall_state, tmp_pat
     st, cache = det.state, det.state.cache
     assert len(st.reservoir) == 4 == len(set(st.reservoir)) and max(st.reservoir) < 30
     assert cache.stats["spilled"] > 0 and cache.stats["loads"] == 0      # every draw was hot
+    assert cache.stats["prefetched"] == 0                               # and nothing was read ahead for nothing
     assert all(i == k or i < k for k, i in drawn) and len(drawn) == 30 * 5
     assert any(i < k - 5 for k, i in drawn)                             # old frames are still drawn
     # a round no longer than the reservoir draws exactly as without one (the paper's schedule)

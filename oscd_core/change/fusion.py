@@ -104,12 +104,14 @@ def fusion_step(state: ChangeState, i: int, path: str | None = None, backend: st
 def sample_online_view(state: ChangeState, k: int | None = None) -> int:
     """Current frame k with probability `current_frame_prob`, else uniform over [0, k]: over
     the state's reservoir of views when it has one (a uniform sample of [0, k]; the same
-    draws as over [0, k] while the round is no longer than the reservoir)."""
+    draws as over [0, k] while the round is no longer than the reservoir). A k beyond the
+    newest view (`_peek_online_draws`: the next frame's draws) draws from today's reservoir,
+    as the next frame will, but for the one member the next view may replace."""
     k = len(state.views) - 1 if k is None else k
     if state.rng.random() < state.config.current_frame_prob:
         return k
     res = state.reservoir
-    if res and len(state.views) == k + 1:
+    if res and k >= len(state.views) - 1:
         return res[int(state.rng.integers(0, len(res)))]
     return int(state.rng.integers(0, k + 1))
 
