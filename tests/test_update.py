@@ -224,22 +224,50 @@ def test_benchmark_mean_has_the_documented_shape():
     assert mean["ours"]["psnr"] == 2.0 and mean["ours"]["lpips"] == 1.0 and mean["fading_db"]["ours"] == 0.1
 
 
-def test_colour_transfer_follows_a_light_change_without_touching_geometry():
-    from oscd_core.update.optimise import transfer_colors
-
-    rng = np.random.default_rng(1)
-    g = ground(rng)
+def relit_ground(seed: int, n_cams: int, gain: float, bias: float):
+    """The ground, ring cameras and its renders under another light (gain · colour + bias)."""
+    g = ground(np.random.default_rng(seed))
     g.ids = torch.arange(len(g))
-    cams = ring_cameras(4)
+    cams = ring_cameras(n_cams)
     with torch.no_grad():
         outs = [rasterize(g, c, backend="numba") for c in cams]
-        targets = [(0.8 * o.color + 0.05 * o.alpha[..., None]).clamp(0, 1) for o in outs]   # dimmer, bluish-grey
+        targets = [(gain * o.color + bias * o.alpha[..., None]).clamp(0, 1) for o in outs]
+    return g, cams, targets
+
+
+def test_colour_fit_follows_a_light_change_without_touching_geometry():
+    from oscd_core.update.appearance import fit_colors
+
+    g, cams, targets = relit_ground(1, 4, 0.8, 0.05)        # dimmer, bluish-grey
     keep = [np.ones((c.height, c.width), bool) for c in cams]
-    cfg = UpdateConfig.preset("cpu", color_transfer_passes=2)
-    out = transfer_colors(g, torch.ones(len(g), dtype=torch.bool), targets, cams, keep, cfg)
+    rows = torch.ones(len(g), dtype=torch.bool)
+    rows[::7] = False                                   # rows that must not move
+    fit = fit_colors(g, rows, targets, cams, keep, prior=0.3, iterations=60)
+    out = fit.gaussians
     for name in GEOMETRY:
         assert torch.equal(getattr(out, name), getattr(g, name)), name
+    assert torch.equal(out.sh[~rows], g.sh[~rows]) and torch.equal(out.sh[:, 1:], g.sh[:, 1:])
+    assert fit.relative_residual < 1e-2
     with torch.no_grad():
         before = np.mean([psnr(rasterize(g, c, backend="numba").color.numpy(), t.numpy()) for c, t in zip(cams, targets)])
         after = np.mean([psnr(rasterize(out, c, backend="numba").color.numpy(), t.numpy()) for c, t in zip(cams, targets)])
     assert after > before + 10.0
+
+
+def test_colour_fit_leaves_unseen_gaussians_exactly_as_they_were():
+    from oscd_core.update.appearance import fit_colors
+
+    g, cams, targets = relit_ground(2, 3, 0.7, 0.0)
+    keep = [np.zeros((c.height, c.width), bool) for c in cams]
+    for k in keep:
+        k[:, : k.shape[1] // 2] = True                  # only the left halves supervise
+    seen, supervised = torch.zeros(len(g), dtype=torch.bool), torch.zeros(len(g), dtype=torch.bool)
+    for c, k in zip(cams, keep):
+        bw = blend_weights(g, c, min_weight=1e-3)
+        seen[bw.gaussian] = True
+        supervised[bw.gaussian[torch.from_numpy(k.reshape(-1))[bw.pixel]]] = True
+    assert (seen & ~supervised).sum() > 30             # seen, but only at pixels that do not supervise
+    fit = fit_colors(g, torch.ones(len(g), dtype=torch.bool), targets, cams, keep)
+    moved = (fit.delta != 0).any(1)
+    assert moved.any() and not (moved & ~supervised).any()
+    assert fit.delta[moved].mean() < 0                  # the targets are darker

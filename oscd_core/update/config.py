@@ -43,6 +43,12 @@ class UpdateConfig(BaseModel):
                                                          "freezes them by accident)")
     new_init_opacity: float = 0.1
     new_init_scale: float = Field(0.5, description="initial size × mean distance to 3 neighbours")
+    fill_uncovered: bool = Field(True, description="also model, as new Gaussians, the pixels the reference does not "
+                                                   "cover (alpha < uncovered_alpha: what the survey never saw); they "
+                                                   "are targets of the new geometry, never removal evidence")
+    uncovered_alpha: float = Field(0.5, description="a pixel is uncovered where the reference's alpha is below this")
+    uncovered_residual: float = Field(0.1, description="... and the frame differs from the reference's render there "
+                                                       "by at least this (mean |I − R| over RGB)")
     # --- 3. selective reconstruction
     selective_iterations: int = Field(300, description="training steps of the new Gaussians alone on I·dilate(M)")
     selective_background: Literal["black", "reference"] = Field(
@@ -85,11 +91,11 @@ class UpdateConfig(BaseModel):
                                                    "the end) and a per-image one (exposure flicker, dropped)")
     lr_color: float = Field(2.5e-3, description="learning rate of the SH colour (DC; higher bands ÷ 20) in the "
                                                 "global optimisation (3DGS's own: 2.5e-3)")
-    color_transfer_passes: int = Field(0, description="passes of the backward-free colour transfer of the kept "
-                                                      "Gaussians to the round's images before the global optimisation "
-                                                      "(optimise.transfer_colors; 0: none)")
-    color_transfer_prior: float = Field(1.0, description="colour transfer: pixels' worth of weight that damps the "
-                                                         "step of rarely seen Gaussians")
+    color_fit_iterations: int = Field(40, description="conjugate-gradient steps of the kept Gaussians' colour least "
+                                                       "squares to the round's images outside the changes, before "
+                                                       "the rest of the update (appearance.fit_colors; 0: none)")
+    color_fit_prior: float = Field(0.3, description="colour least squares: λ, in pixels of full weight (a Gaussian "
+                                                    "seen by fewer moves less than the fit would)")
     lr_exposure: float = Field(1e-3, description="learning rate of the per-image gain + bias")
     lr_round_lighting: float = Field(1e-2, description="learning rate of the round's (and replay's) gain + bias")
     replay_every: int = Field(4, description="every k-th global step also replays a reference view (0: no replay)")
@@ -116,6 +122,6 @@ UPDATE_PRESETS: dict[str, dict] = {
             "device": "cuda"},
     # the official code's rules at the `cpu` schedule (the benchmark's method (c))
     "paper": {"removal_rule": "paper", "erode_px": 0, "kernel_side": 0, "selective_background": "black", "freeze_unchanged": False, "reset_all_opacity": True, "opacity_reset_at": 50,
-              "exposure_model": False, "replay_every": 0,
+              "exposure_model": False, "replay_every": 0, "color_fit_iterations": 0, "fill_uncovered": False,
               "learn_new_positions": False},
 }

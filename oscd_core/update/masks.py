@@ -1,5 +1,6 @@
 """Masks of the scene update (METHOD.md §5, step 1): refined change masks dilated into
-reconstruction targets (23×23 ellipse) and eroded for removal decisions."""
+reconstruction targets (23×23 ellipse) and eroded for removal decisions, and the pixels
+the reference does not cover (targets of new geometry too)."""
 
 from __future__ import annotations
 
@@ -48,3 +49,16 @@ def update_masks(mask: np.ndarray, dilate_px: int, erode_px: int, kernel_side: i
     side = max(np.shape(mask))
     return (dilate_mask(mask, scaled_kernel(dilate_px, side, kernel_side)),
             erode_mask(mask, scaled_kernel(erode_px, side, kernel_side)))
+
+
+def uncovered_pixels(alpha: np.ndarray, image: np.ndarray, render: np.ndarray, threshold: float,
+                     min_residual: float, kernel_side: int = 0, size: int = 5) -> np.ndarray:
+    """H×W bool: parts of the site the survey never saw, where the reference covers a
+    frame less than `threshold` (alpha) and the frame shows something its render lacks
+    (mean |image − render| over RGB ≥ min_residual), opened by a size×size ellipse
+    (scaled like the other kernels) so that single pixels at silhouettes do not count."""
+    m = (np.asarray(alpha) < threshold) & (np.abs(np.asarray(image) - np.asarray(render)).mean(-1) >= min_residual)
+    k = scaled_kernel(size, max(m.shape), kernel_side)
+    if not m.any() or k <= 1:
+        return m
+    return cv2.morphologyEx(m.astype(np.uint8), cv2.MORPH_OPEN, _ellipse(k)) > 0

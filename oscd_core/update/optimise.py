@@ -44,38 +44,6 @@ def changed_region(gaussians: Gaussians, cameras: Sequence[Camera], masks: Seque
     return hit
 
 
-@torch.no_grad()
-def transfer_colors(g: Gaussians, rows: torch.Tensor, targets: Sequence[torch.Tensor], cameras: Sequence[Camera],
-                    keep: Sequence[np.ndarray], config: UpdateConfig) -> Gaussians:
-    """Move the DC colour of `rows` towards the round's images without a backward pass:
-    per pass, every Gaussian adds the blending-weighted mean residual (image − render)
-    of the pixels it contributes to, over the `keep` pixels (H×W bool: outside the
-    changed region) of all frames, c += Σ w·r / (Σ w + prior). Along a ray the weights
-    sum to the alpha ≤ 1, so a residual shared by the Gaussians of a pixel is corrected
-    once, not once per Gaussian (a Jacobi step of the colour least squares)."""
-    from dataclasses import replace
-
-    from ..gaussians import C0
-
-    sh = g.sh.clone()
-    r = rows.bool()
-    for _ in range(config.color_transfer_passes):
-        cur = replace(g, sh=sh)
-        num = torch.zeros(len(g), 3, dtype=torch.float64)
-        den = torch.zeros(len(g), dtype=torch.float64)
-        for target, cam, k in zip(targets, cameras, keep):
-            out = rasterize(cur, cam, backend=config.backend).color
-            res = (target - out).reshape(-1, 3)
-            bw = blend_weights(cur, cam, min_weight=config.active_min_weight)
-            use = torch.from_numpy(np.ascontiguousarray(k, bool).reshape(-1))[bw.pixel]
-            w = bw.weight[use].double()
-            num.index_add_(0, bw.gaussian[use], w[:, None] * res[bw.pixel[use]].double())
-            den.index_add_(0, bw.gaussian[use], w)
-        step = (num / (den + config.color_transfer_prior)[:, None]).float()
-        sh[r, 0] += step[r] / C0
-    return replace(g, sh=sh)
-
-
 def bake_lighting(g: Gaussians, rows: torch.Tensor, gain: torch.Tensor, bias: torch.Tensor) -> Gaussians:
     """Apply the round's colour affine c' = gain ⊙ c + bias to the SH of `rows` (exact
     for SH colours before the clamp at 0): DC becomes (gain(C0·f + ½) + bias − ½)/C0,

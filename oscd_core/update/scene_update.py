@@ -23,8 +23,9 @@ from ..camera import scene_extent
 from ..recon.train import resize_view
 from ..render import rasterize
 from .config import UpdateConfig
-from .masks import resize_mask, update_masks
-from .optimise import changed_region, optimise_merged, replay_views, transfer_colors
+from .masks import resize_mask, uncovered_pixels, update_masks
+from .appearance import fit_colors
+from .optimise import changed_region, optimise_merged, replay_views
 from .removal import select_removed
 from .seed import seed_new_geometry
 from .selective import match_colors, new_gaussians, reconstruct_selected
@@ -115,17 +116,30 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
                             np.zeros(0, np.int64), nid, {**t, "total": time.perf_counter() - t0},
                             {"changed_pixels": 0})
 
+    # 1b. the round's lighting: the reference's colours fitted to the frames outside the changes
+    t1 = time.perf_counter()
+    source = reference
+    if cfg.adapt_color and cfg.color_fit_iterations > 0:
+        reference = fit_colors(reference, torch.ones(len(reference), dtype=torch.bool), images, cams,
+                               [~m for m in dil], cfg.color_fit_prior, cfg.color_fit_iterations,
+                               backend=cfg.backend).gaussians
+    t["colors"] = time.perf_counter() - t1
+
     # 2. seed points of the new geometry
     t1 = time.perf_counter()
     with torch.no_grad():
-        ref_depth, ref_color = [], []
-        for cam in cams:
+        ref_depth, ref_color, uncovered = [], [], []
+        for cam, im in zip(cams, images):
             out = rasterize(reference, cam, backend=cfg.backend)
             d = out.depth / out.alpha.clamp_min(1e-6)
             ref_depth.append(torch.where(out.alpha > 0.5, d, torch.full_like(d, float("nan"))).numpy())
             ref_color.append(out.color.clamp(0, 1))
+            if cfg.fill_uncovered:
+                uncovered.append(uncovered_pixels(out.alpha.numpy(), im.numpy(), ref_color[-1].numpy(),
+                                                  cfg.uncovered_alpha, cfg.uncovered_residual, cfg.kernel_side))
+    targets = [d | u for d, u in zip(dil, uncovered)] if cfg.fill_uncovered else dil
     np_images = [im.numpy() for im in images]
-    seeds = seed_new_geometry(np_images, cams, dil, ref_depth, cfg)
+    seeds = seed_new_geometry(np_images, cams, targets, ref_depth, cfg)
     t["seed"] = time.perf_counter() - t1
 
     # 3. selective reconstruction of the new Gaussians
@@ -135,8 +149,8 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
         new = new_gaussians(seeds.points, seeds.colors, degree, nid, cfg)
         backgrounds = None
         if cfg.selective_background == "reference":
-            backgrounds = [match_colors(c, im, torch.from_numpy(~m)) for c, im, m in zip(ref_color, images, dil)]
-        new, nid = reconstruct_selected(new, images, [torch.from_numpy(m) for m in dil], cams, extent, cfg,
+            backgrounds = [match_colors(c, im, torch.from_numpy(~m)) for c, im, m in zip(ref_color, images, targets)]
+        new, nid = reconstruct_selected(new, images, [torch.from_numpy(m) for m in targets], cams, extent, cfg,
                                         nid + len(new), progress, backgrounds)
         nid = max(nid, new.next_id())
     else:
@@ -160,10 +174,6 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
         changed_ref[~removed] = active[:len(kept)]
         work = [c.scaled(min(1.0, cfg.max_side / max(c.width, c.height))) for c in reference_cameras]
         replay = replay_views(reference, changed_ref, new, work, cfg)
-    if cfg.adapt_color and cfg.color_transfer_passes > 0:
-        rows = torch.zeros(len(merged), dtype=torch.bool)
-        rows[:len(kept)] = True
-        merged = transfer_colors(merged, rows, images, cams, [~m for m in dil], cfg)
     t["merge"] = time.perf_counter() - t1
     t1 = time.perf_counter()
     result, nid, _ = optimise_merged(merged, active, images, cams, extent, cfg, nid, replay, progress)
@@ -171,8 +181,8 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
     t["global"] = time.perf_counter() - t1
     t["total"] = time.perf_counter() - t0
 
-    removed_ids, added_ids, adapted_ids, reshaped_ids = _id_diff(reference, result)
-    info = {"changed_pixels": n_changed, "seed_points": dict(seeds.source), "new_after_selective": len(new),
+    removed_ids, added_ids, adapted_ids, reshaped_ids = _id_diff(source, result)
+    info = {"changed_pixels": n_changed, "uncovered_pixels": int(sum(u.sum() for u in uncovered)), "seed_points": dict(seeds.source), "new_after_selective": len(new),
             "removed_by_rule": int(removed.sum()), "active": int(active.sum()), "replay_views": len(replay),
             "gaussians": len(result), "rule": cfg.removal_rule}
     log.info("update: %d removed, %d added, %d colour-adapted, %d reshaped; %d Gaussians; %.1f s",
