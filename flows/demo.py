@@ -40,6 +40,10 @@ DEMO_PRESETS: dict[str, dict[str, Any]] = {
              "change": {"preset": "cpu", "pose": {"min_inliers": 15}}, "refine_steps": 50,
              "update": {"preset": "cpu", "max_new_points": 500, "selective_max_gaussians": 1500,
                         "selective_iterations": 60, "global_iterations": 20}},
+    # the dev suite's own settings (`oscd bench detect` / `oscd bench update`): for
+    # `oscd bench campaign --settings dev` on multi-round dev variants (320-px sites)
+    "dev": {"synth": "bench_indoor_ff", "capture": {}, "train": "cpu", "change": "cpu", "refine_steps": None,
+            "update": "cpu"},
 }
 
 

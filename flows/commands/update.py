@@ -139,7 +139,7 @@ def register_campaign(bench_app: typer.Typer) -> None:
         rounds: int = typer.Option(3, "--rounds", min=2, help="inspection rounds of the site"),
         out: Path = typer.Option(Path("out/bench_campaign"), "--out", help="folder of the site and the stores"),
         demo_preset: str = typer.Option("demo", "--settings", help="training / detection settings of a demo preset "
-                                                                     "(flows.demo.DEMO_PRESETS): demo or tiny"),
+                                                                     "(flows.demo.DEMO_PRESETS): demo, tiny or dev"),
         update_preset: str = typer.Option("cpu", "--update-preset", help="scene update preset"),
         mode: str = typer.Option("both", "--mode", help="both | update | no-update: which campaigns to run"),
     ) -> None:
