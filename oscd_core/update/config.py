@@ -79,7 +79,7 @@ class UpdateConfig(BaseModel):
     remnant_fraction: float = Field(0.5, description="ours: ... removed when this share of them is removed")
     remnant_passes: int = Field(3, description="ours: rounds of the remnant rule (0: off)")
     # --- 5. restricted global optimisation
-    global_iterations: int = Field(100, description="steps of the merged scene on all training frames")
+    global_iterations: int = Field(300, description="steps of the merged scene on all training frames")
     active_min_weight: float = Field(1.0 / 255, description="a Gaussian with this weight at a dilated changed "
                                                             "pixel in any view is 'in the changed region'")
     freeze_unchanged: bool = Field(True, description="Gaussians outside the changed region keep their geometry "
@@ -113,7 +113,7 @@ class UpdateConfig(BaseModel):
 
 
 UPDATE_PRESETS: dict[str, dict] = {
-    # 2-core CPU: 320-px frames, 300 selective + 100 global steps, our rules
+    # 2-core CPU: 320-px frames, 300 selective + 300 global steps, our rules
     "cpu": {},
     # data-centre GPU: full-size frames, the paper's budget, our rules
     "gpu": {"max_side": 1008, "selective_iterations": 3000, "global_iterations": 1000, "carve_samples": 2000,
