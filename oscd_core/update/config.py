@@ -50,7 +50,7 @@ class UpdateConfig(BaseModel):
     uncovered_residual: float = Field(0.1, description="... and the frame differs from the reference's render there "
                                                        "by at least this (mean |I − R| over RGB)")
     # --- 3. selective reconstruction
-    selective_iterations: int = Field(300, description="training steps of the new Gaussians alone on I·dilate(M)")
+    selective_iterations: int = Field(600, description="training steps of the new Gaussians alone on I·dilate(M)")
     selective_background: Literal["black", "reference"] = Field(
         "reference", description="what the new Gaussians are composited over in the selective reconstruction: "
                              "'black' against I·dilate(M) (the official code), 'reference' = the reference's "
@@ -113,7 +113,7 @@ class UpdateConfig(BaseModel):
 
 
 UPDATE_PRESETS: dict[str, dict] = {
-    # 2-core CPU: 320-px frames, 300 selective + 300 global steps, our rules
+    # 2-core CPU: 320-px frames, 600 selective + 300 global steps, our rules
     "cpu": {},
     # data-centre GPU: full-size frames, the paper's budget, our rules
     "gpu": {"max_side": 1008, "selective_iterations": 3000, "global_iterations": 1000, "carve_samples": 2000,
