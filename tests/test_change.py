@@ -580,10 +580,16 @@ def test_spilled_state_pickles_by_reference_and_continues(wall_state, tmp_path):
 
     gc.collect()
     assert folder.is_dir()
-    st = pickle.loads(blob)
-    shutil.rmtree(folder)
     from oscd_core.change.spill import ScratchError
 
+    first = sorted(folder.glob("*.bin"))[0]
+    whole = first.read_bytes()
+    first.write_bytes(whole[:100])                     # a truncated file: a clear error, not garbage
+    with pytest.raises(ScratchError, match="truncated"):
+        pickle.loads(blob).masks()
+    first.write_bytes(whole)
+    st = pickle.loads(blob)
+    shutil.rmtree(folder)
     with pytest.raises(ScratchError, match="re-run the online stage"):
         st.masks()
 

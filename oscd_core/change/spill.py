@@ -28,10 +28,12 @@ state refers to.
 from __future__ import annotations
 
 import logging
+import mmap
 import os
 import shutil
 import tempfile
 import threading
+import warnings
 import weakref
 from collections import OrderedDict
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -47,6 +49,8 @@ if TYPE_CHECKING:
     from .representation import ChangeView
 
 log = logging.getLogger(__name__)
+
+_POPULATE = getattr(mmap, "MAP_POPULATE", 0)
 
 #: the per-view arrays that are spilled (all other fields are metadata, kept in RAM)
 ARRAYS = ("cue", "crow", "col", "val", "crow_t", "col_t", "val_t")
@@ -174,35 +178,40 @@ class ViewCache:
 
     @staticmethod
     def _read(path: str, nbytes: int) -> np.ndarray:
+        """The spilled file mapped read-only with its pages read in (MAP_POPULATE): file
+        pages, not heap, so a view that goes cold again gives its memory back at once
+        (27 MB heap buffers per read fragmented the heap of a long refinement)."""
         try:
-            buf = np.empty(nbytes, np.uint8)
             with open(path, "rb") as f:
-                got = f.readinto(memoryview(buf))
+                got = os.fstat(f.fileno()).st_size
+                if got < nbytes:
+                    raise ScratchError(f"the spilled view {path} is truncated ({got} of {nbytes} bytes): re-run "
+                                       "the online stage")
+                mm = mmap.mmap(f.fileno(), nbytes, flags=mmap.MAP_SHARED | _POPULATE, prot=mmap.PROT_READ)
         except OSError as exc:
             raise ScratchError(f"cannot read the spilled view {path}: {exc.strerror or exc}; the round's scratch "
                                "folder is gone or unreadable: re-run the online stage") from exc
-        if got != nbytes:
-            raise ScratchError(f"the spilled view {path} is truncated ({got} of {nbytes} bytes): re-run the "
-                               "online stage")
-        return buf
+        return np.frombuffer(mm, np.uint8)
 
     def load(self, view: "ChangeView") -> None:
         """Read a spilled view's arrays back into RAM (from a prefetch when one is pending)."""
         with self._lock:
             fut = self._pending.pop(view._key, None)
         buf = fut.result() if fut is not None else self._read(view._file, view._file_bytes)
-        for name, dt, n, off in view._layout:
-            a = buf[off:off + n * np.dtype(dt).itemsize].view(dt)
-            view.__dict__[name] = torch.from_numpy(a)
+        with warnings.catch_warnings():   # views of a read-only mapping: the fusion only reads them
+            warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+            for name, dt, n, off in view._layout:
+                a = buf[off:off + n * np.dtype(dt).itemsize].view(dt)
+                view.__dict__[name] = torch.from_numpy(a)
         self.stats["loads"] += 1
         self.stats["bytes_read"] += view._file_bytes
         self.touch(view)
 
     def prefetch(self, views: list["ChangeView"]) -> None:
         """Read the spilled ones of `views` in a background thread (each at most once, at
-        most capacity/2 in flight); reads pending for other views are dropped."""
+        most capacity/4 in flight); reads pending for other views are dropped."""
         cold = list({v._key: v for v in views if v._file is not None and "val" not in v.__dict__}.values())
-        cold = cold[: max(1, self.capacity // 2)]
+        cold = cold[: max(1, self.capacity // 4)]
         keys = {v._key for v in cold}
         with self._lock:
             for k in [k for k in self._pending if k not in keys]:
