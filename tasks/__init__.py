@@ -11,7 +11,8 @@ from __future__ import annotations
 from typing import Any
 
 from prefect import get_run_logger, task
-from prefect.cache_policies import INPUTS, NO_CACHE, TASK_SOURCE
+from prefect.cache_policies import INPUTS, NO_CACHE, TASK_SOURCE, CacheKeyFnPolicy
+from prefect.utilities.hashing import hash_objects
 
 from oscd_core.errors import OscdError
 
@@ -23,6 +24,18 @@ from .steps import FrameSource, OnlineOutcome, RoundConfig, ReferenceCameras, Su
 CACHED = INPUTS + TASK_SOURCE
 #: the same, ignoring which flow run asks (a re-run of a failed round hits the cache)
 CACHED_ACROSS_RUNS = (INPUTS - "flow_run_id") + TASK_SOURCE
+
+
+def _outcome_inputs_key(context, parameters: dict[str, Any]) -> str | None:
+    """The inputs' hash with an `OnlineOutcome` stood for by its identity (`OnlineOutcome.key`):
+    its ChangeState does not hash the same once the result is persisted and read back, so
+    the stages after detection missed the cache on a re-run and were recomputed."""
+    return hash_objects({k: v.key() if isinstance(v, OnlineOutcome) else v for k, v in parameters.items()},
+                        raise_on_failure=True)
+
+
+#: the stages after detection (their inputs hold the online outcome): cached as CACHED
+AFTER_DETECTION = CacheKeyFnPolicy(cache_key_fn=_outcome_inputs_key) + TASK_SOURCE
 
 
 def not_user_error(task, task_run, state) -> bool:
@@ -85,7 +98,7 @@ def detect_online(site, round: int, snapshot: str, source: FrameSource, config: 
     return out
 
 
-@task(name="post-refine", cache_policy=CACHED, persist_result=True)
+@task(name="post-refine", cache_policy=AFTER_DETECTION, persist_result=True)
 def refine(site, snapshot: str, outcome: OnlineOutcome, config: RoundConfig):
     get_run_logger().info("round %d: post-refinement of %d frames", outcome.round, len(outcome.names))
     return steps.refine_round(site, snapshot, outcome, config)

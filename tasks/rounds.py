@@ -81,6 +81,11 @@ class OnlineOutcome:
     seconds: float = 0.0
     snapshot_id: str | None = None
 
+    def key(self) -> tuple:
+        """What identifies this outcome for a cache key: the round, the detect commit it
+        wrote and its frames' statuses."""
+        return (self.round, self.snapshot_id, sorted(self.status.items()))
+
     @property
     def frames(self) -> int:
         return sum(1 for s in self.status.values() if s != "unreadable")

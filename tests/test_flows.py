@@ -282,6 +282,10 @@ def test_failed_update_rerun_skips_detection(tmp_path, monkeypatch):
     images, gt = ch.round_dirs(1)
     failing = {"on": True}
     calls = ch.fail_stage(monkeypatch, "update_round", "update", "scene update crashed", lambda n: failing["on"])
+    from tasks import steps
+
+    refine_round, refined = steps.refine_round, []
+    monkeypatch.setattr(steps, "refine_round", lambda *a, **k: refined.append(1) or refine_round(*a, **k))
     kwargs = dict(gt=str(gt), change=ch.CHANGE, refine_steps=ch.REFINE_STEPS, batch_frames=4)
     failed = inspection_round(ch.SITE, str(images), str(root), return_state=True, **kwargs)
     assert failed.is_failed() and "injected" in failed.message
@@ -290,7 +294,7 @@ def test_failed_update_rerun_skips_detection(tmp_path, monkeypatch):
     assert calls == {"detect": 1, "update": 2}                 # the task's one retry failed too
     failing["on"] = False
     retry(str(failed.state_details.flow_run_id), store=str(root))
-    assert calls == {"detect": 1, "update": 3}
+    assert calls == {"detect": 1, "update": 3} and len(refined) == 1   # nor refinement
     assert site.completed_rounds() == [0, 1] and site.history()[0].stage == "update"
     with get_client(sync_client=True) as client:
         runs = [r for r in client.read_flow_runs() if r.parameters.get("store") == str(root)]
