@@ -179,9 +179,11 @@ class XFeatExtractor(FeatureExtractor):
         x, w0, h0, sx, sy = self._prepare(image)
         top_k = self.config.top_k if top_k is None else int(top_k)
         captured = {}
+        me = threading.get_ident()
 
         def keep_dense(_module, _inputs, outputs) -> None:   # must return None: a value would replace the output
-            captured["M1"] = outputs[0]
+            if threading.get_ident() == me:   # the model is shared: another thread's pass is not this one's
+                captured["M1"] = outputs[0]
 
         hook = self.model.net.register_forward_hook(keep_dense) if with_dense else None
         try:

@@ -11,7 +11,9 @@ entry, then reduced serially, so no atomics and a deterministic result). Project
 SH stay in torch under autograd.
 For the online loop (METHOD.md §4) the same forward pass also emits the blending weights
 as CSR arrays of W_view (pixels × Gaussians, pixel then depth order) through per-tile
-buffers, and `csr_transpose` builds Wᵀ by a counting sort. Tested against the `torch`
+buffers, and `csr_transpose` builds Wᵀ by a counting sort. The kernels called from Python
+release the GIL (`nogil`), so a render overlaps other threads' work (the pipelined online
+loop). Tested against the `torch`
 backend, the brute-force oracle and float64 finite differences.
 """
 
@@ -45,9 +47,14 @@ def numba_available() -> bool:
     return numba is not None
 
 
+def numba_threads() -> int | None:
+    """numba's thread count in the calling thread (None without numba)."""
+    return numba.get_num_threads() if numba is not None else None
+
+
 if numba is not None:
 
-    @njit(cache=True)
+    @njit(cache=True, nogil=True)
     def _bin_tiles(order, x0, x1, y0, y1, tiles_x, tiles_y):
         """Tile lists: for every tile the Gaussians (in `order`, i.e. front to back) whose
         pixel box touches it. Returns (start offsets T+1, Gaussian indices, and offsets T+1
@@ -181,7 +188,7 @@ if numba is not None:
                 t_final[(ty0 + li // TILE) * width + tx0 + li % TILE] = T[li]
         return n_pairs, q - cap[t]
 
-    @njit(parallel=True, cache=True)
+    @njit(parallel=True, cache=True, nogil=True)
     def _forward(starts, lists, geom, x0, x1, y0, y1, cx, cy, k, color, depth, width, height, tiles_x, min_weight,
                  out_color, out_alpha, out_depth, counts, t_final, last, visible, with_weights, cap, buf_g, buf_w,
                  buf_li, used):
@@ -193,7 +200,7 @@ if numba is not None:
                                               t_final, last, visible, with_weights, cap, buf_g, buf_w, buf_li)
         return pairs.sum()
 
-    @njit(parallel=True, cache=True)
+    @njit(parallel=True, cache=True, nogil=True)
     def _scatter(cap, used, buf_g, buf_w, buf_li, crow, width, tiles_x, out_g, out_w):
         """Tile buffers → CSR arrays of W (rows = pixels), depth order kept in every row."""
         for t in prange(cap.shape[0] - 1):
@@ -267,7 +274,7 @@ if numba is not None:
                     S[li] += w * v
                     Tc[li] = Ti
 
-    @njit(parallel=True, cache=True)
+    @njit(parallel=True, cache=True, nogil=True)
     def _backward(starts, lists, geom, x0, x1, y0, y1, cx, cy, k, color, depth, width, height, tiles_x,
                   t_final, last, g_color, g_alpha, g_depth, n_gaussians):
         buf = np.zeros((lists.shape[0], 7 + color.shape[1]), np.float64)
@@ -282,7 +289,7 @@ if numba is not None:
                 acc[g, q] += buf[j, q]
         return acc
 
-    @njit(parallel=True, cache=True)
+    @njit(parallel=True, cache=True, nogil=True)
     def _csr_transpose(crow, col, val, n_cols, n_chunks):
         """Counting sort by column in `n_chunks` row blocks: one histogram per block, then
         every block writes its entries from its own cursors, so the rows of every column
