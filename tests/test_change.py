@@ -406,6 +406,19 @@ def test_end_to_end_tiny_site_beats_pairwise(tiny_sites):
     pytest.tiny_changed_fraction = float(np.mean([m.mean() for m in det.masks().values()]))
 
 
+@pytest.mark.slow
+def test_pipelined_loop_on_the_tiny_site_gives_the_sequential_masks(tiny_sites):
+    """Localised with the pose index, XFeat cues: the pipelined loop (the default) and the
+    sequential one give the same results, masks bit for bit."""
+    site, _, ref, index = tiny_sites
+    _, pipe, _ = _run_round(site, ref, index, ChangeConfig.preset("cpu"))
+    _, seq, _ = _run_round(site, ref, index, ChangeConfig.preset("cpu", {"loop.sequential": True}))
+    assert sum(r.ok for r in seq) >= len(seq) - 1
+    _compare_results(seq, pipe)
+    assert [r.camera.to_dict() if r.camera else None for r in seq] == [r.camera.to_dict() if r.camera else None
+                                                                       for r in pipe]
+
+
 @pytest.fixture(scope="module")
 def distractor_round(tiny_sites):
     """The distractor-only round of the tiny site, online, then refined (the preset's budget)."""
@@ -476,6 +489,123 @@ def test_detector_keeps_frame_images_and_renders_only_when_asked(wall_state):
     assert set(keeping.images) == set(keeping.renders) == set(keeping.cues) == {"f0", "f1", "f2"}
     assert keeping.renders["f0"].shape == (H, W, 3)
 
+
+
+# ---------------------------------------------------------------------------------------
+# the pipelined online loop (oscd_core.change.pipeline): the sequential loop's results
+# ---------------------------------------------------------------------------------------
+class _LocalisesByName:
+    """A localiser plug-in: the camera of a frame by name, unlocalised for the others, an
+    error for `raise_on`."""
+
+    def __init__(self, cams: dict[str, Camera], raise_on: str | None = None):
+        self.cams, self.raise_on = cams, raise_on
+
+    def localise(self, image, camera):
+        from oscd_core.pose import PoseResult
+
+        key = float(image[0, 0, 0])   # the frame's id is written in its first pixel
+        n = f"f{int(round(key * 100)):02d}"
+        if n == self.raise_on:
+            raise RuntimeError(f"test: localiser failed on {n}")
+        if self.cams.get(n) is None:
+            return PoseResult("unlocalised", "test: no matches", timings_ms={"descriptors": 1.0})
+        return PoseResult("ok", camera=self.cams[n], inliers=99, timings_ms={"descriptors": 1.0})
+
+
+def _tagged_round(cams, n=9):
+    """n random frames over the three cameras, frame i's id in its first pixel; f04 has no pose
+    (unlocalised) and f06 is unreadable."""
+    rng = np.random.default_rng(5)
+    frames, known = [], {}
+    for i in range(n):
+        img = rng.random((H, W, 3)).astype(np.float32)
+        img[0, 0, 0] = i / 100
+        name = f"f{i:02d}"
+        frames.append(UnreadableFrame(name, cams[0], "corrupt") if i == 6 else Frame(img, cams[i % 3], name))
+        known[name] = None if i == 4 else cams[i % 3]
+    return frames, known
+
+
+def _compare_results(a, b):
+    assert [(r.name, r.status, r.reason, r.inliers) for r in a] == [(r.name, r.status, r.reason, r.inliers) for r in b]
+    for x, y in zip(a, b):
+        assert (x.mask is None) == (y.mask is None), x.name
+        if x.mask is not None:
+            assert np.array_equal(x.mask, y.mask), x.name
+
+
+@pytest.mark.parametrize("loop", [{}, {"loop.workers": "localise|render+cues"}, {"loop.workers": "localise+render+cues"}, {"loop.queue_depth": 2}])
+def test_pipelined_loop_gives_the_sequential_results(wall_state, loop):
+    g, cams, _ = wall_state
+    frames, known = _tagged_round(cams)
+    cfg = ChangeConfig.preset("cpu", {"cues.feature": "none", "fusion.n_iter": 4, **loop})
+    runs = {}
+    for seq in (True, False):
+        det = OnlineDetector(g, None, cfg, localiser=_LocalisesByName(known))
+        runs[seq] = det, list(detect_online(g, None, frames, cfg, detector=det, progress=False, sequential=seq))
+    (sd, seq), (pd, pipe) = runs[True], runs[False]
+    assert [r.status for r in pipe] == ["ok"] * 4 + ["unlocalised", "ok", "unreadable", "ok", "ok"]
+    _compare_results(seq, pipe)
+    assert any(r.mask.any() for r in pipe if r.ok)
+    assert torch.equal(sd.state.d, pd.state.d) and [v.name for v in pd.state.views] == [v.name for v in sd.state.views]
+    assert [r.name for r in pd.results] == [f.name for f in frames]
+    r_seq, r_pipe = sd.refine(20), pd.refine(20)
+    assert all(np.array_equal(r_seq[n], r_pipe[n]) for n in r_seq)
+
+
+def _online_workers() -> list[threading.Thread]:
+    return [t for t in threading.enumerate() if t.name.startswith("oscd-online")]
+
+
+def test_pipelined_loop_stops_its_workers_when_the_consumer_stops_early(wall_state):
+    g, cams, _ = wall_state
+    before = torch.get_num_threads()
+    cfg = ChangeConfig.preset("cpu", {"cues.feature": "none", "fusion.n_iter": 1, "loop.threads": before + 1})
+    read = []
+
+    def frames():
+        rng = np.random.default_rng(0)
+        for i in range(1000):
+            read.append(i)
+            yield Frame(rng.random((H, W, 3)).astype(np.float32), cams[i % 3], f"f{i:03d}")
+
+    poses = {f"f{i:03d}": cams[i % 3] for i in range(1000)}
+    gen = detect_online(g, None, frames(), cfg, poses=poses, progress=False)
+    got = [next(gen).name for _ in range(2)]
+    assert got == ["f000", "f001"] and _online_workers()
+    assert torch.get_num_threads() == before + 1     # the loop's setting while it runs ...
+    gen.close()
+    assert not _online_workers()
+    assert torch.get_num_threads() == before         # ... restored when it stops
+    assert len(read) <= 2 + 3     # the two results, plus at most the frames in flight (queue depth 1)
+
+
+def test_pipelined_loop_raises_a_stage_error_in_order_and_stops(wall_state):
+    """An exception in a worker (a localiser plug-in failing) comes out at its frame, after the
+    results before it, as in the sequential loop; the workers end, nothing hangs. Unreadable
+    and unlocalised frames stay results."""
+    g, cams, _ = wall_state
+    frames, known = _tagged_round(cams)
+    cfg = ChangeConfig.preset("cpu", {"cues.feature": "none", "fusion.n_iter": 1})
+    for seq in (True, False):
+        det = OnlineDetector(g, None, cfg, localiser=_LocalisesByName(known, raise_on="f07"))
+        got = []
+        with pytest.raises(RuntimeError, match="localiser failed on f07"):
+            for r in detect_online(g, None, frames, cfg, detector=det, progress=False, sequential=seq):
+                got.append(r.status)
+        assert got == ["ok"] * 4 + ["unlocalised", "ok", "unreadable"], seq
+        assert not _online_workers()
+
+    def broken_source():
+        yield frames[0]
+        raise OSError("test: camera disconnected")
+
+    gen = detect_online(g, None, broken_source(), cfg, poses={"f00": cams[0]}, progress=False)
+    assert next(gen).ok
+    with pytest.raises(OSError, match="camera disconnected"):
+        next(gen)
+    assert not _online_workers()
 
 
 # ---------------------------------------------------------------------------------------

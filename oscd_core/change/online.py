@@ -13,6 +13,7 @@ steps over all frames; `detect_offline` optimises all frames jointly.
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -28,9 +29,10 @@ from ..io import fit_max_side, is_image, read_image
 from ..pose import Localiser, PoseResult
 from ..recon.reference import ReferenceScene
 from ..render import BlendWeights, blend_weights
-from .config import ChangeConfig, resolve_config
+from .config import PREPARE_STAGES, ChangeConfig, resolve_config
 from .cues import ChangeCues, compute_cues, get_dense_features
 from .fusion import fuse_frame, optimise
+from .pipeline import pipelined, with_intra_op_threads
 from .representation import ChangeState, ChangeView
 
 log = logging.getLogger(__name__)
@@ -79,6 +81,24 @@ def _fit_size(image: np.ndarray, camera: Camera, max_side: int) -> tuple[np.ndar
     if (camera.width, camera.height) != (w, h):
         camera = camera.resized(w, h)
     return fit_max_side(image, camera, max_side)
+
+
+@dataclass
+class PreparedFrame:
+    """A frame after the stages that need only R_ref (`OnlineDetector.prepare`): its image
+    fitted to `max_side`, camera, the render of R_ref, its view (cue + W_view) and cues, and
+    the timings so far; `result` instead when the frame ends there (unreadable, unlocalised)."""
+
+    name: str
+    timings_ms: dict[str, float]
+    image: np.ndarray | None = None
+    camera: Camera | None = None
+    inliers: int = 0
+    dense: torch.Tensor | None = None
+    rendered: np.ndarray | None = None
+    view: ChangeView | None = None
+    cues: ChangeCues | None = None
+    result: FrameResult | None = None
 
 
 class FrameLocaliser(Protocol):
@@ -155,69 +175,121 @@ class OnlineDetector:
         rendered, _ = self.render_reference(camera, self.config.fusion.min_weight)
         compute_cues(rendered, rendered, self.config.cues, self.features)
 
-    def process(self, frame: Frame, camera: Camera | None = None, n_iter: int | None = None) -> FrameResult:
-        """Detect changes in one frame. `camera`: a known pose (skips localisation)."""
-        cfg = self.config
+    def localise_frame(self, frame: Frame, camera: Camera | None = None) -> PreparedFrame:
+        """The first stage of a frame: its image checked and fitted to `max_side`, then its pose
+        (`camera`: a known pose, which skips localisation). An unreadable or unlocalised frame
+        ends here with its `FrameResult` in `.result`."""
         t = {k: 0.0 for k in MODULES}
+        p = PreparedFrame(frame.name, t)
         if frame.image is None:
-            r = FrameResult(frame.name, "unreadable", reason=getattr(frame, "reason", "") or "image could not be read",
-                            timings_ms=t)
-            self.results.append(r)
-            return r
+            p.result = FrameResult(frame.name, "unreadable", timings_ms=t,
+                                   reason=getattr(frame, "reason", "") or "image could not be read")
+            return p
         try:
             image = np.asarray(frame.image, dtype=np.float32)
             if image.ndim != 3 or image.shape[2] < 3:
                 raise ValueError(f"expected an H×W×3 image, got shape {image.shape}")
             image = np.ascontiguousarray(image[..., :3])
-            image, intr = _fit_size(image, frame.camera, cfg.max_side)
+            image, intr = _fit_size(image, frame.camera, self.config.max_side)
         except Exception as exc:
-            r = FrameResult(frame.name, "unreadable", reason=str(exc), timings_ms=t)
-            self.results.append(r)
-            return r
-
-        # 1. pose
+            p.result = FrameResult(frame.name, "unreadable", reason=str(exc), timings_ms=t)
+            return p
+        p.image = image
         if camera is not None:
-            cam = camera if (camera.width, camera.height) == (intr.width, intr.height) else \
+            p.camera = camera if (camera.width, camera.height) == (intr.width, intr.height) else \
                 camera.resized(intr.width, intr.height)
-            inliers, dense = 0, None
-        else:
-            reuse = self._reuse_dense and isinstance(self.localiser, Localiser)   # a plug-in may not offer it
-            pr = self.localiser.localise(image, intr, with_dense=True) if reuse else self.localiser.localise(image, intr)
-            t.update({k: float(v) for k, v in pr.timings_ms.items() if k in t})
-            if not pr.ok:
-                log.info("frame %s unlocalised: %s", frame.name, pr.reason)
-                r = FrameResult(frame.name, "unlocalised", reason=pr.reason, timings_ms=t, inliers=pr.inliers)
-                self.results.append(r)
-                return r
-            cam, inliers, dense = pr.camera, pr.inliers, getattr(pr, "dense", None)
-            if (cam.width, cam.height) != (intr.width, intr.height):
-                cam = cam.resized(intr.width, intr.height)
+            return p
+        reuse = self._reuse_dense and isinstance(self.localiser, Localiser)   # a plug-in may not offer it
+        pr = self.localiser.localise(image, intr, with_dense=True) if reuse else self.localiser.localise(image, intr)
+        t.update({k: float(v) for k, v in pr.timings_ms.items() if k in t})
+        if not pr.ok:
+            log.info("frame %s unlocalised: %s", frame.name, pr.reason)
+            p.result = FrameResult(frame.name, "unlocalised", reason=pr.reason, timings_ms=t, inliers=pr.inliers)
+            return p
+        cam, p.inliers, p.dense = pr.camera, pr.inliers, getattr(pr, "dense", None)
+        p.camera = cam if (cam.width, cam.height) == (intr.width, intr.height) else cam.resized(intr.width, intr.height)
+        return p
 
-        # 2. render + blending weights (one forward pass)
+    def render_frame(self, p: PreparedFrame) -> PreparedFrame:
+        """The second stage: one forward pass of R_ref at the frame's pose, the render and the
+        sparse blending weights (its view, no cue yet). Needs only R_ref, not the state."""
+        if p.result is not None:
+            return p
         t0 = time.perf_counter()
-        rendered, view = self.render_reference(cam, cfg.fusion.min_weight)
-        view.name = frame.name
-        view.matrices()
+        p.rendered, p.view = self.render_reference(p.camera, self.config.fusion.min_weight)
+        p.view.name = p.name
+        p.view.matrices()
+        p.timings_ms["render"] = (time.perf_counter() - t0) * 1e3
+        return p
+
+    def cue_frame(self, p: PreparedFrame) -> PreparedFrame:
+        """The third stage: the change cues of the frame against its render (the view's C)."""
+        if p.result is not None:
+            return p
+        t0 = time.perf_counter()
+        p.cues = compute_cues(p.image, p.rendered, self.config.cues, self.features, inference_features=p.dense)
+        p.view.cue = p.cues.combined.reshape(-1).float().contiguous()
+        p.dense = None
+        p.timings_ms["cues"] = (time.perf_counter() - t0) * 1e3
+        return p
+
+    def prepare(self, frame: Frame, camera: Camera | None = None) -> PreparedFrame:
+        """Everything of a frame that needs only R_ref (localisation, render, cues): it can run
+        ahead of `commit` of the frames before it (the pipelined loop)."""
+        return self.cue_frame(self.render_frame(self.localise_frame(frame, camera)))
+
+    def commit(self, p: PreparedFrame, n_iter: int | None = None) -> FrameResult:
+        """The stage that needs the round's state: the prepared view joins it, n_iter fusion
+        steps, the mask. Frames must be committed in their order."""
+        if p.result is not None:
+            self.results.append(p.result)
+            return p.result
+        t0 = time.perf_counter()
+        self.state.add_view(p.view)
+        fuse_frame(self.state, self.config.fusion.n_iter if n_iter is None else n_iter)
         t1 = time.perf_counter()
-        # 3. cues
-        cues = compute_cues(image, rendered, cfg.cues, self.features, inference_features=dense)
-        view.cue = cues.combined.reshape(-1).float().contiguous()
-        t2 = time.perf_counter()
-        # 4. fusion
-        self.state.add_view(view)
-        fuse_frame(self.state, cfg.fusion.n_iter if n_iter is None else n_iter)
-        t3 = time.perf_counter()
-        # 5. mask
         mask = self.state.mask(len(self.state.views) - 1)
-        t4 = time.perf_counter()
-        t.update(render=(t1 - t0) * 1e3, cues=(t2 - t1) * 1e3, fusion=(t3 - t2) * 1e3, mask=(t4 - t3) * 1e3)
+        t2 = time.perf_counter()
+        p.timings_ms.update(fusion=(t1 - t0) * 1e3, mask=(t2 - t1) * 1e3)
         if self.keep_views:
-            self.cues[frame.name] = cues
-            self.images[frame.name] = image
-            self.renders[frame.name] = rendered
-        r = FrameResult(frame.name, "ok", cam, mask, cues.numpy() if cfg.keep_cues else None, t, inliers=inliers)
+            self.cues[p.name] = p.cues
+            self.images[p.name] = p.image
+            self.renders[p.name] = p.rendered
+        r = FrameResult(p.name, "ok", p.camera, mask, p.cues.numpy() if self.config.keep_cues else None,
+                        p.timings_ms, inliers=p.inliers)
         self.results.append(r)
         return r
+
+    def process(self, frame: Frame, camera: Camera | None = None, n_iter: int | None = None) -> FrameResult:
+        """Detect changes in one frame (`prepare` then `commit`). `camera`: a known pose (skips
+        localisation)."""
+        return self.commit(self.prepare(frame, camera), n_iter)
+
+    def stream(self, frames: Iterable[Frame], poses: dict[str, Camera] | None = None,
+               sequential: bool | None = None) -> Iterator[FrameResult]:
+        """`process` over `frames`, one result per frame in order: pipelined (`pipeline`: the
+        next frames are read, localised and rendered (`loop.workers`) in worker threads while
+        this one is fused; the same results) unless `sequential` (default
+        `config.loop.sequential`). Every stage runs with `loop.threads` intra-op threads (the
+        calling thread too, while the stream runs)."""
+        loop = self.config.loop
+        seq = loop.sequential if sequential is None else sequential
+        cam = (lambda f: None) if poses is None else (lambda f: poses.get(f.name))
+        if seq:
+            return with_intra_op_threads((self.process(f, cam(f)) for f in frames), loop.threads)
+        run = {"localise": lambda f: self.localise_frame(f, cam(f)), "render": self.render_frame,
+               "cues": self.cue_frame}
+        workers = loop.worker_stages()
+        rest = list(PREPARE_STAGES[sum(len(w) for w in workers):])
+
+        def chain(names: list[str]):
+            return lambda x: functools.reduce(lambda acc, n: run[n](acc), names, x)
+
+        stages = [chain(w) for w in workers]
+        tail = chain(rest)
+        return with_intra_op_threads(pipelined(frames, stages, lambda p: self.commit(tail(p)), depth=loop.queue_depth,
+                                               threads=[loop.threads] * len(stages), name="oscd-online"),
+                                     loop.threads)
 
     # -- after the round -----------------------------------------------------------------
     def masks(self) -> dict[str, np.ndarray]:
@@ -235,22 +307,25 @@ class OnlineDetector:
 
 def detect_online(reference, pose_index, frames: Iterable[Frame], config: ChangeConfig | str | None = None,
                   detector: OnlineDetector | None = None, poses: dict[str, Camera] | None = None,
-                  progress: bool = True) -> Iterator[FrameResult]:
-    """Stream one `FrameResult` per frame of `frames` (any iterable, consumed lazily).
+                  progress: bool = True, sequential: bool | None = None) -> Iterator[FrameResult]:
+    """Stream one `FrameResult` per frame of `frames` (any iterable, consumed lazily; read
+    ahead by the pipelined loop, see `OnlineDetector.stream`).
 
     `poses`: known cameras by frame name (skips localisation; benchmarks of fusion
-    alone). Pass `detector` to keep the state for `refine` afterwards."""
+    alone). Pass `detector` to keep the state for `refine` afterwards. `sequential`: the
+    one-frame-at-a-time loop instead of the pipelined one (default `config.loop.sequential`)."""
     det = detector or OnlineDetector(reference, pose_index, config)
     from tqdm.auto import tqdm
 
     bar = tqdm(desc="online change detection", unit="frame", disable=None if progress else True, leave=False)
+    results = det.stream(frames, poses, sequential)
     try:
-        for frame in frames:
-            r = det.process(frame, None if poses is None else poses.get(frame.name))
+        for r in results:
             bar.update(1)
             bar.set_postfix_str(f"{r.name}: {r.status}")
             yield r
     finally:
+        results.close()   # stops the pipeline's workers when the caller stops early
         bar.close()
 
 
