@@ -1,6 +1,7 @@
 """`oscd bench detect` runs end to end on the tiny site (short schedules) and writes the
 JSON issue 5 documents: per-scene and mean scores of every method, FPS, the per-module
-breakdown, the fusion speedup and the n_iter sweep."""
+breakdown, the fusion speedup, the n_iter sweep, and the sequential and pipelined online
+loops on the same frames."""
 
 import json
 
@@ -58,6 +59,15 @@ def test_bench_detect_writes_the_documented_json(tmp_path, bench_cache):
     assert data["settings"]["n_scenes"] == 1
     assert data["settings"]["change_config"]["cues"]["pixel_floor"] == 0.3     # the resolved preset is recorded
     assert "mIoU / F1 per method" in res.output and "sweep n_iter" in res.output
+    # both online loops on the same frames: wall-clock FPS of each, their ratio, identical masks
+    loops = scene["loops"]
+    for name in ("sequential", "pipelined"):
+        assert loops[name]["fps"] > 0 and set(loops[name]["breakdown_ms"]) == MODULES
+        assert _scores_ok(loops[name]["online"]) and loops[name]["cpu_ms_per_frame"] > 0
+    assert loops["masks_identical"] and loops["sequential"]["online"] == loops["pipelined"]["online"]
+    assert scene["fps"] == loops["pipelined"]["fps"] and scene["pipeline_speedup"] == loops["speedup"]
+    assert data["loops"]["masks_identical"] and data["loops"]["pipelined"]["fps_median"] > 0
+    assert "online loop" in res.output
 
 
 @pytest.mark.slow

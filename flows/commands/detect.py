@@ -72,9 +72,38 @@ def print_table(scenes: list[dict], mean: dict) -> None:
     if ff.get("online") is not None:
         typer.echo(f"pixels flagged: online {ff['online']:.2%}, refined {ff['refined']:.2%}")
     typer.echo("breakdown (ms/frame): " + ", ".join(f"{k} {v:.1f}" for k, v in mean["breakdown_ms"].items()))
+    print_loops(scenes, mean.get("loops", {}))
     if mean.get("fusion_speedup"):
         typer.echo(f"fusion speedup (autograd / sparse): {mean['fusion_speedup']:.1f}x")
     typer.echo("sweep n_iter: " + ", ".join(f"{n}: F1 {v['f1']:.3f} @ {v['fps']:.2f} fps" for n, v in mean["sweep"].items()))
+
+
+def print_loops(scenes: list[dict], loops: dict) -> None:
+    """The two online loops on the same frames: FPS per scene, the medians, the ratio, the
+    breakdown and F1 of each."""
+    if not loops:
+        return
+    typer.echo("online loop (wall-clock FPS on the same frames; the pipelined loop's module times overlap)")
+    head = f"{'scene':<24}{'sequential':>12}{'pipelined':>12}{'ratio':>8}{'F1 seq':>9}{'F1 pipe':>9}{'same masks':>12}"
+    typer.echo(head)
+    typer.echo("-" * len(head))
+    for s in scenes:
+        lp = s.get("loops")
+        if lp:
+            typer.echo(f"{s['scene']:<24}{lp['sequential']['fps']:>12.2f}{lp['pipelined']['fps']:>12.2f}"
+                       f"{lp['speedup']:>8.2f}{lp['sequential']['online']['f1']:>9.3f}"
+                       f"{lp['pipelined']['online']['f1']:>9.3f}{'yes' if lp['masks_identical'] else 'NO':>12}")
+    sq, pp = loops["sequential"], loops["pipelined"]
+    typer.echo(f"{'median':<24}{sq['fps_median']:>12.2f}{pp['fps_median']:>12.2f}{loops['speedup_median']:>8.2f}"
+               f"{sq['f1']:>9.3f}{pp['f1']:>9.3f}{'yes' if loops['masks_identical'] else 'NO':>12}")
+    ac, la = loops["available_cores"], loops["load_avg_1min"]
+    typer.echo(f"cores this process got during the runs: median {ac['median']:.2f} (min {ac['min']:.2f}); load "
+               f"average {la['min']:.2f}–{la['max']:.2f}; pipelined bound on 2 free cores (model, from the "
+               f"sequential breakdown): {loops['pipelined_bound_fps_2_cores_median']:.2f} fps")
+    for name in ("sequential", "pipelined"):
+        typer.echo(f"breakdown {name} (ms/frame): "
+                   + ", ".join(f"{k} {v:.1f}" for k, v in loops[name]["breakdown_ms"].items())
+                   + f"; CPU {loops[name]['cpu_ms_per_frame']:.0f} ms/frame")
 
 
 def _bench_long(json_path: Path, scenes: list[Path], cache: Path, cfg: ChangeConfig, train, n: int,
@@ -149,6 +178,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
                                            "path (generated, cached under --cache/long), peak RSS, FPS of the "
                                            "first/last 100 frames and F1 vs the scene's 25-frame round"),
         window: int = typer.Option(100, "--window", help="--long: frames of the first/last FPS windows"),
+        loop_repeats: int = typer.Option(1, "--loop-repeats", help="runs of each online loop (sequential and "
+                                         "pipelined, alternately) per scene; the median FPS is reported"),
     ) -> None:
         """Online / refined / offline / baselines on the dev suite: table + JSON."""
         cfg = change_config(preset, sets)   # a bad --set fails before any scene runs
@@ -168,6 +199,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
             scenes = [sc for sc in scenes if sc.name not in done]
         settings = {"preset": preset, "train_preset": tpreset, "refine_steps": refine_steps,
                     "offline_steps": offline_steps, "train_iters": train_iters, "init_scale": init_scale,
+                    "loop_repeats": loop_repeats,
                     "overrides": parse_assignments(sets), "change_config": cfg.model_dump(mode="json")}
 
         def write() -> None:
@@ -176,7 +208,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
 
         for sc in scenes:
             typer.echo(f"scene {sc.name} ...", err=True)
-            rows.append(bench_scene(sc, cache, cfg, train, refine_steps, offline_steps, speed_steps))
+            rows.append(bench_scene(sc, cache, cfg, train, refine_steps, offline_steps, speed_steps, loop_repeats))
             write()
         if not scenes:
             write()

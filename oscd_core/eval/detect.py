@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import threading
 import time
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -19,18 +21,20 @@ from typing import Any
 
 import cv2
 import numpy as np
+import torch
 
 from ..change import OnlineDetector, SceneLayout, baselines, detect_online, frames_from_folder, inference_camera
 from ..change.config import ChangeConfig
 from ..change.fusion import fusion_step, optimise
 from ..change.online import MODULES, FrameResult, replay_online
+from ..change.pipeline import intra_op_threads
 from ..change.representation import ChangeState
 from ..errors import InputError
 from ..io import load_gt_masks
 from ..metrics import evaluate_masks, timing_summary
 from ..recon.reference import build_reference
 from ..recon.train import TrainConfig
-from ..render.numba_backend import numba_available
+from ..render.numba_backend import numba_available, numba_threads
 
 log = logging.getLogger(__name__)
 
@@ -153,10 +157,115 @@ def time_fusion(state: ChangeState, n_steps: int, backend: str) -> tuple[float, 
     return res["sparse"][0], res["autograd"][0], dl
 
 
+def available_cores(n_threads: int = 2, seconds: float = 0.2) -> float:
+    """The cores this process gets now (the machine may be shared): `n_threads` threads of
+    single-threaded torch matrix products against one thread's rate (≈ 2 on a free 2-core
+    machine, ≈ 1 when other jobs keep a core busy)."""
+    a = torch.randn(256, 256)
+
+    def work(n: int) -> None:
+        with intra_op_threads(1):
+            for _ in range(n):
+                a @ a
+
+    with intra_op_threads(1):
+        t0 = time.perf_counter()
+        work(20)
+        n = max(20, int(20 * seconds / max(time.perf_counter() - t0, 1e-6)))
+        t0 = time.perf_counter()
+        work(n)
+        one = time.perf_counter() - t0
+    threads = [threading.Thread(target=work, args=(n,)) for _ in range(n_threads)]
+    t0 = time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return n_threads * one / (time.perf_counter() - t0)
+
+
+def pipeline_bound_fps(breakdown_ms: Mapping[str, float], workers: list[list[str]], cores: int = 2) -> float:
+    """The pipelined loop's FPS bound on `cores` free cores from a sequential breakdown: the
+    slowest thread (each worker's stages; the calling thread's remaining stages, fusion and
+    mask) or the total work over the cores, whichever is longer (no overheads: a model)."""
+    stage_ms = {"localise": sum(breakdown_ms[k] for k in ("descriptors", "retrieval", "pose")),
+                "render": breakdown_ms["render"], "cues": breakdown_ms["cues"]}
+    done = [n for w in workers for n in w]
+    threads = [sum(stage_ms[n] for n in w) for w in workers]
+    threads.append(sum(stage_ms[n] for n in stage_ms if n not in done) + breakdown_ms["fusion"] + breakdown_ms["mask"])
+    per_frame = max(max(threads), sum(threads) / cores)
+    return 1e3 / per_frame if per_frame > 0 else float("inf")
+
+
+def run_loop(det: OnlineDetector, frames: list, sequential: bool) -> tuple[list[FrameResult], dict]:
+    """One online round of `det` over `frames` (in RAM, so reads are not timed) through the
+    sequential or the pipelined loop: its results and wall-clock figures (FPS of the loop as
+    a whole: the pipelined loop's module times overlap), the process's CPU time per frame
+    and, when it started, the 1-minute load average and the cores this process got
+    (`available_cores`: the machine may be shared)."""
+    load, cores = os.getloadavg()[0], available_cores()
+    t0, c0 = time.perf_counter(), time.process_time()
+    results = list(det.stream(frames, sequential=sequential))
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    n = max(1, len(results))
+    return results, {"fps": len(results) / wall if wall else None, "wall_s": wall, "cpu_ms_per_frame": cpu / n * 1e3,
+                     "load_avg_1min": load, "available_cores": cores}
+
+
+def compare_loops(ref, index, config: ChangeConfig, frames: list, gt: Mapping[str, np.ndarray], camera=None,
+                  repeats: int = 1) -> tuple[OnlineDetector, list[FrameResult], dict]:
+    """The sequential and the pipelined online loop on the same frames, alternately `repeats`
+    times each (sequential first), each run with a fresh detector warmed up at `camera`:
+    per loop the median FPS (and every run's), CPU ms per frame, the per-module breakdown
+    and the online scores; the ratio of the median FPS; whether every run gave the first
+    run's masks bit for bit. Returns the detector (it kept its views) and the results of the
+    last run of the configured loop (`config.loop.sequential`), and the figures."""
+    runs: dict[str, list] = {"sequential": [], "pipelined": []}
+    first, identical, kept = None, True, None
+    main = "sequential" if config.loop.sequential else "pipelined"
+    for _ in range(max(1, repeats)):
+        for name in runs:
+            kept = None if name == main else kept   # at most two detectors (≈ 27 MB per view each) alive
+            det = OnlineDetector(ref, index, config, keep_views=name == main)
+            if camera is not None:
+                det.warm_up(camera)
+            results, fig = run_loop(det, frames, name == "sequential")
+            masks = [r.mask for r in results]
+            first = masks if first is None else first
+            identical &= len(masks) == len(first) and all(
+                (a is None and b is None) or (a is not None and b is not None and np.array_equal(a, b))
+                for a, b in zip(first, masks))
+            fig["breakdown_ms"] = timing_summary([r.timings_ms for r in results if r.ok], MODULES)
+            fig["online"] = scores({r.name: r.mask for r in results}, gt)
+            fig["non_fusion_s"] = sum(v for r in results for k, v in r.timings_ms.items() if k != "fusion") / 1e3
+            runs[name].append(fig)
+            if name == main:
+                kept = (det, results)
+            del det, results
+    out: dict[str, Any] = {}
+    for name, figs in runs.items():
+        fps = [f["fps"] for f in figs]
+        mid = figs[int(np.argsort(fps)[len(fps) // 2])]     # the median run (the upper one of an even count)
+        out[name] = {**mid, "fps": float(np.median(fps)), "fps_runs": fps,
+                     "load_avg_1min_runs": [f["load_avg_1min"] for f in figs],
+                     "available_cores_runs": [f["available_cores"] for f in figs]}
+    out["speedup"] = out["pipelined"]["fps"] / out["sequential"]["fps"]
+    out["masks_identical"] = bool(identical)
+    out["repeats"] = max(1, repeats)
+    loop = config.loop
+    out["pipelined_bound_fps_2_cores"] = pipeline_bound_fps(out["sequential"]["breakdown_ms"], loop.worker_stages())
+    out["settings"] = {"workers": loop.workers, "threads": loop.threads,
+                       "queue_depth": loop.queue_depth, "torch_threads": torch.get_num_threads(),
+                       "numba_threads": numba_threads(), "omp_num_threads": os.environ.get("OMP_NUM_THREADS")}
+    return kept[0], kept[1], out
+
+
 def bench_scene(scene: str | Path, cache: str | Path, config: ChangeConfig, train: TrainConfig,
-                refine_steps: int | None = None, offline_steps: int | None = None, speed_steps: int = 8) -> dict:
+                refine_steps: int | None = None, offline_steps: int | None = None, speed_steps: int = 8,
+                loop_repeats: int = 1) -> dict:
     """One scene of the change-detection benchmark (GT poses of the reference, GT masks).
-    The reference is cached in `cache/<scene name>`."""
+    The reference is cached in `cache/<scene name>`. The online round runs through both
+    loops (`compare_loops`, `loop_repeats` times each); the configured one gives the scores."""
     scene = Path(scene)
     layout = SceneLayout.from_dir(scene, use_gt_poses=True)
     if layout.gt_masks is None:
@@ -168,19 +277,21 @@ def bench_scene(scene: str | Path, cache: str | Path, config: ChangeConfig, trai
     gt = load_gt_masks(layout.gt_masks)
     intr = inference_camera(layout, ref.cameras)
     frames = list(frames_from_folder(layout.inference_images, intr))   # read before timing: I/O excluded
-    det = OnlineDetector(ref, index, config, keep_views=True)           # the baselines need the views
-    if frames and ref.cameras:
-        det.warm_up(next(iter(ref.cameras.values())).resized(frames[0].camera.width, frames[0].camera.height))
-    t0 = time.perf_counter()
-    results = [det.process(f) for f in frames]
-    wall = time.perf_counter() - t0
+    cam0 = next(iter(ref.cameras.values())).resized(frames[0].camera.width, frames[0].camera.height) \
+        if frames and ref.cameras else None
+    # both online loops on the same frames; the configured one's detector (it kept its views:
+    # the baselines need them) serves the rest of the benchmark
+    det, results, loops = compare_loops(ref, index, config, frames, gt, cam0, loop_repeats)
     ok = [r for r in results if r.ok]
     names = [r.name for r in results]
     shape = _mask_shape(results, intr)
     online = {r.name: r.mask for r in results}
+    main = "sequential" if config.loop.sequential else "pipelined"
     out: dict[str, Any] = {"scene": scene.name, "frames": len(results), "localised": len(ok), "setup_s": setup_s,
-                           "n_gaussians": len(ref.gaussians), "reference": ref.info, "fps": len(results) / wall,
-                           "breakdown_ms": timing_summary([r.timings_ms for r in ok], MODULES)}
+                           "n_gaussians": len(ref.gaussians), "reference": ref.info, "fps": loops[main]["fps"],
+                           "breakdown_ms": loops[main]["breakdown_ms"], "loops": loops,
+                           "fps_sequential": loops["sequential"]["fps"], "fps_pipelined": loops["pipelined"]["fps"],
+                           "pipeline_speedup": loops["speedup"]}
     out["online"] = scores(online, gt)
     out["memory"] = memory_figures(det)
     state0 = det.state.fork()
@@ -218,7 +329,8 @@ def bench_scene(scene: str | Path, cache: str | Path, config: ChangeConfig, trai
                                      "autograd_backend": backend}
         out["fusion_speedup"] = ta / ts
     # n_iter sweep: same poses and cues, fusion re-run; FPS = frames / (measured non-fusion time + fusion time)
-    non_fusion_s = sum(sum(v for k, v in r.timings_ms.items() if k != "fusion") for r in results) / 1e3
+    # of the sequential loop (the pipelined loop's module times overlap)
+    non_fusion_s = loops["sequential"]["non_fusion_s"]
     out["sweep"] = {}
     for n in SWEEP:
         masks, fs, _ = replay_online(det.gaussians, state0.views, config, n_iter=n)
@@ -412,6 +524,7 @@ def bench_summary(scenes: list[dict]) -> dict:
                                         for k in ("online", "refined")}
     out["flagged_fraction"] = {k: m(lambda s, k=k: s.get("flagged_fraction", {}).get(k)) for k in ("online", "refined")}
     out["fps"] = m(lambda s: s["fps"])
+    out["loops"] = loops_summary(scenes)
     # the per-frame memory budget: the largest peak RSS, the mean bytes of a kept view
     out["memory"] = {"peak_rss_bytes": max((s["memory"]["peak_rss_bytes"] for s in scenes if "memory" in s),
                                            default=None),
@@ -425,10 +538,36 @@ def bench_summary(scenes: list[dict]) -> dict:
     return out
 
 
+def loops_summary(scenes: list[dict]) -> dict:
+    """The two online loops over scenes: per loop the mean and median (over scenes) of the
+    FPS, the mean breakdown and online F1; the median of the per-scene FPS ratios; whether
+    every scene gave identical masks."""
+    rows = [s["loops"] for s in scenes if "loops" in s]
+    if not rows:
+        return {}
+    out: dict[str, Any] = {}
+    for name in ("sequential", "pipelined"):
+        fps = [r[name]["fps"] for r in rows]
+        mods = rows[0][name]["breakdown_ms"]
+        out[name] = {"fps_mean": float(np.mean(fps)), "fps_median": float(np.median(fps)),
+                     "cpu_ms_per_frame": float(np.mean([r[name]["cpu_ms_per_frame"] for r in rows])),
+                     "breakdown_ms": {k: float(np.mean([r[name]["breakdown_ms"][k] for r in rows])) for k in mods},
+                     "f1": float(np.mean([r[name]["online"]["f1"] for r in rows])),
+                     "miou": float(np.mean([r[name]["online"]["miou"] for r in rows]))}
+    out["speedup_median"] = float(np.median([r["speedup"] for r in rows]))
+    out["speedup_of_medians"] = out["pipelined"]["fps_median"] / out["sequential"]["fps_median"]
+    out["masks_identical"] = all(r["masks_identical"] for r in rows)
+    out["pipelined_bound_fps_2_cores_median"] = float(np.median([r["pipelined_bound_fps_2_cores"] for r in rows]))
+    for key in ("load_avg_1min", "available_cores"):
+        vals = [x for r in rows for name in ("sequential", "pipelined") for x in r[name][f"{key}_runs"]]
+        out[key] = {"min": float(min(vals)), "median": float(np.median(vals)), "max": float(max(vals))}
+    return out
+
+
 def bench_document(scenes: list[dict], settings: Mapping[str, Any]) -> dict:
     """The JSON document of `oscd bench detect`: scenes by name, their mean, the headline
     numbers at the top level, the settings (with the resolved change config)."""
     mean = bench_summary(scenes)
     return {"scenes": {r["scene"]: r for r in scenes}, "mean": mean,
-            **{k: mean[k] for k in ("fps", "breakdown_ms", "memory", "fusion_speedup", "sweep")},
+            **{k: mean[k] for k in ("fps", "breakdown_ms", "memory", "fusion_speedup", "sweep", "loops")},
             "settings": {**settings, "n_scenes": len(scenes)}}
