@@ -20,6 +20,7 @@ from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
 
+import cv2
 import torch
 
 log = logging.getLogger(__name__)
@@ -38,16 +39,19 @@ class _Raised:
 @contextmanager
 def intra_op_threads(n: int):
     """Run the block with `n` intra-op threads in this thread (torch; numba follows torch in
-    `render`), then restore the previous count; 0 leaves the setting alone."""
-    old = torch.get_num_threads()
-    if not n or n == old:
+    `render`) and in OpenCV's pool (process-wide: 1 runs its functions serially, so its idle
+    workers do not spin beside ours), then restore the previous counts; 0 leaves them alone."""
+    if not n:
         yield
         return
+    old, old_cv = torch.get_num_threads(), cv2.getNumThreads()
     torch.set_num_threads(int(n))
+    cv2.setNumThreads(0 if n == 1 else int(n))    # OpenCV: 0 = serial
     try:
         yield
     finally:
         torch.set_num_threads(old)
+        cv2.setNumThreads(old_cv)
 
 
 def with_intra_op_threads(results: Iterator, n: int) -> Iterator:
