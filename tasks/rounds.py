@@ -106,8 +106,7 @@ def detect_round(site, round: int, snapshot: str, source: FrameSource, config: R
     t0 = time.perf_counter()
     with site.round_writer(round, (h, w), flow_run_id=flow_run_id, config_hash=round_config_hash(config),
                            batch_frames=config.batch_frames, stage=DETECT_STAGE) as writer:
-        for frame in iter_frames(source, camera):
-            res = detector.process(frame)
+        for res in detector.stream(iter_frames(source, camera)):   # pipelined unless change.loop.sequential
             status[res.name] = res.status
             if res.status == "unreadable":
                 log.warning("round %d: frame %s is unreadable; skipped", round, res.name)

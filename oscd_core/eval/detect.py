@@ -441,15 +441,18 @@ def long_site(scene: str | Path, n: int, root: str | Path) -> Path:
 
 
 def _run_round(det: OnlineDetector, frames, every: int = 10) -> tuple[list[FrameResult], list[float], list[int]]:
-    """det.process over `frames` (read lazily; the read is not timed): results, seconds per
-    frame, RSS sampled every `every` frames."""
+    """`det.stream` over `frames` (read lazily, the configured loop): results, seconds per
+    frame (the interval between consecutive results, the read included where it is not
+    overlapped), RSS sampled every `every` frames."""
     results, secs, rss = [], [], []
-    for i, f in enumerate(frames):
-        t0 = time.perf_counter()
-        results.append(det.process(f))
-        secs.append(time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    for i, r in enumerate(det.stream(frames)):
+        results.append(r)
+        t1 = time.perf_counter()
+        secs.append(t1 - t0)
         if i % every == 0:
             rss.append(rss_bytes())
+        t0 = time.perf_counter()
     return results, secs, rss
 
 
