@@ -7,6 +7,7 @@ STAMP := $(VENV)/.setup-stamp
 # keeping big blocks in the heap makes the torch rasteriser up to ~2x faster (README).
 export MALLOC_MMAP_MAX_ := 0
 export MALLOC_TRIM_THRESHOLD_ := 17179869184
+export MALLOC_ARENA_MAX := 1
 export PREFECT_SERVER_ANALYTICS_ENABLED := false
 export DO_NOT_TRACK := 1
 

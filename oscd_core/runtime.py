@@ -3,7 +3,12 @@
 glibc's allocator serves every large block with a fresh mmap and returns it on free,
 so each big tensor of a rasterisation pass page-faults afresh (ARCHITECTURE.md). The
 same effect as MALLOC_MMAP_MAX_=0 / MALLOC_TRIM_THRESHOLD_ is set at run time with
-mallopt: large blocks stay in the heap and are reused. The CLI calls this at start-up.
+mallopt: large blocks stay in the heap and are reused. A second thread would get its own
+arena, whose 64 MB heaps glibc unmaps as soon as they are empty whatever the trim
+threshold, so the pipelined online loop's worker page-faulted its render buffers afresh
+every frame (≈ 45 ms of kernel time per frame at 320×240): one arena for all threads
+(as MALLOC_ARENA_MAX=1) keeps them in the reused heap too. The CLI calls this at start-up,
+before any thread allocates.
 """
 
 from __future__ import annotations
@@ -17,11 +22,13 @@ log = logging.getLogger(__name__)
 
 M_TRIM_THRESHOLD = -1
 M_MMAP_MAX = -4
+M_ARENA_MAX = -8
 _tuned = False
 
 
 def tune_allocator() -> bool:
-    """Keep large blocks in the glibc heap (no-op elsewhere or when OSCD_ALLOCATOR=glibc)."""
+    """Keep large blocks in the glibc heap, one arena for all threads (no-op elsewhere or
+    when OSCD_ALLOCATOR=glibc)."""
     global _tuned
     if _tuned or os.environ.get("OSCD_ALLOCATOR", "tuned") == "glibc":
         return _tuned
@@ -30,7 +37,8 @@ def tune_allocator() -> bool:
         return False
     try:
         libc = ctypes.CDLL(name)
-        ok = libc.mallopt(M_MMAP_MAX, 0) == 1 and libc.mallopt(M_TRIM_THRESHOLD, 2 ** 31 - 1) == 1
+        ok = (libc.mallopt(M_MMAP_MAX, 0) == 1 and libc.mallopt(M_TRIM_THRESHOLD, 2 ** 31 - 1) == 1
+              and libc.mallopt(M_ARENA_MAX, 1) == 1)
     except (OSError, AttributeError):  # not glibc
         return False
     _tuned = bool(ok)
