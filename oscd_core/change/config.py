@@ -159,9 +159,9 @@ class LoopConfig(BaseModel):
                          "the frames goes with the first); the calling thread runs the other stages, then fusion + "
                          "mask. 'localise+render' balances two cores (≈ 180 / 190 ms per frame at 320×240); "
                          "'localise+render+cues' leaves fusion alone; 'localise|render+cues' etc. add workers")
-    threads: int = Field(1, ge=0, description="intra-op threads (torch; numba up to NUMBA_NUM_THREADS) of every "
-                         "stage of the online loop, sequential or pipelined: each worker and the calling thread "
-                         "while the stream runs (0: the process's). 1 suits a 2-core machine: the workers and the "
+    threads: int = Field(1, ge=0, description="intra-op threads (torch; numba up to NUMBA_NUM_THREADS; OpenCV's "
+                         "pool, serial at 1) of every stage of the online loop, sequential or pipelined: each worker "
+                         "and the calling thread while the stream runs (0: the process's). 1 suits a 2-core machine: the workers and the "
                          "calling thread fill the cores, more would oversubscribe them (OpenMP's spinning "
                          "barriers). Masks depend on it (torch's reductions split by thread), not on the loop")
     queue_depth: int = Field(1, ge=1, description="pipelined: frames a worker may hand on ahead of the next "

@@ -6,8 +6,10 @@ index → one forward pass of R_ref at the estimated pose giving both the render
 the sparse blending weights → change cues → n_iter Adam steps of L_SSF (sparse path)
 → the mask m > 0.5. `OnlineDetector.process` does one frame; `detect_online` streams
 any iterable of frames (a folder, a folder being filled, a generator) and yields one
-`FrameResult` per frame as soon as it is computed. Unreadable and unlocalised frames
-are reported in their result, never raised. `refine` adds a fixed number of uniform
+`FrameResult` per frame as soon as it is computed, pipelined by default (`pipeline`: the
+stages that need only R_ref, `prepare`, run a frame ahead in a worker thread of `commit`,
+fusion + mask; the same results). Unreadable and unlocalised frames are reported in
+their result, never raised. `refine` adds a fixed number of uniform
 steps over all frames; `detect_offline` optimises all frames jointly.
 """
 
