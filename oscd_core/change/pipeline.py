@@ -4,9 +4,10 @@ worker threads ahead of the stage that needs the round's state (METHOD.md §2–
 `pipelined(source, stages, consume)` reads `source` and runs `stages[i]` in worker thread i,
 each handing its output to the next over a bounded queue (`depth` items), while the calling
 thread runs `consume` on each last-stage output, in source order. The online detector puts
-read + localisation + render of R_ref + cues in the workers (R_ref is fixed during a round)
-and fusion + mask in `consume` (they need the state of every earlier frame), so frame k+1 is
-prepared while frame k is fused: the results are the sequential loop's, in the same order.
+the read, localisation and render of R_ref in the worker (`loop.workers`; R_ref is fixed
+during a round) and the cues, fusion + mask in `consume` (fusion needs the state of every
+earlier frame), so frame k+1 is prepared while frame k is fused: the results are the
+sequential loop's, in the same order.
 An exception raised by the source or a stage comes out of the generator at that item, after
 the results before it; closing the generator early stops the workers.
 """
