@@ -8,7 +8,9 @@ arena, whose 64 MB heaps glibc unmaps as soon as they are empty whatever the tri
 threshold, so the pipelined online loop's worker page-faulted its render buffers afresh
 every frame (≈ 45 ms of kernel time per frame at 320×240): one arena for all threads
 (as MALLOC_ARENA_MAX=1) keeps them in the reused heap too. The CLI calls this at start-up,
-before any thread allocates.
+before any thread allocates. The price: freed memory stays resident, so code that frees
+a large block for good (a long round's spilled view) hands the heap's free pages back
+with `release_free_memory`.
 """
 
 from __future__ import annotations
@@ -24,6 +26,18 @@ M_TRIM_THRESHOLD = -1
 M_MMAP_MAX = -4
 M_ARENA_MAX = -8
 _tuned = False
+_libc = None
+
+
+def _glibc():
+    global _libc
+    if _libc is None:
+        name = ctypes.util.find_library("c")
+        try:
+            _libc = ctypes.CDLL(name) if name else False
+        except OSError:
+            _libc = False
+    return _libc
 
 
 def tune_allocator() -> bool:
@@ -32,11 +46,10 @@ def tune_allocator() -> bool:
     global _tuned
     if _tuned or os.environ.get("OSCD_ALLOCATOR", "tuned") == "glibc":
         return _tuned
-    name = ctypes.util.find_library("c")
-    if not name:
+    libc = _glibc()
+    if not libc:
         return False
     try:
-        libc = ctypes.CDLL(name)
         ok = (libc.mallopt(M_MMAP_MAX, 0) == 1 and libc.mallopt(M_TRIM_THRESHOLD, 2 ** 31 - 1) == 1
               and libc.mallopt(M_ARENA_MAX, 1) == 1)
     except (OSError, AttributeError):  # not glibc
@@ -44,3 +57,17 @@ def tune_allocator() -> bool:
     _tuned = bool(ok)
     log.debug("allocator tuned: %s", _tuned)
     return _tuned
+
+
+def release_free_memory() -> bool:
+    """Return the free pages of the heap to the OS (glibc's malloc_trim(0); False where
+    there is none). Under `tune_allocator` (or MALLOC_TRIM_THRESHOLD_) nothing freed is
+    ever returned otherwise."""
+    libc = _glibc()
+    if not libc:
+        return False
+    try:
+        libc.malloc_trim(0)
+    except AttributeError:  # not glibc
+        return False
+    return True

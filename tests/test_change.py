@@ -669,6 +669,22 @@ def test_long_round_draws_from_a_reservoir_that_stays_in_ram(wall_state, tmp_pat
     assert torch.equal(a.state.d, b.state.d) and all(np.array_equal(on_a[n], on_b[n]) for n in on_a)
 
 
+def test_heap_of_evicted_views_goes_back_only_when_views_are_read_back(wall_state, tmp_path, monkeypatch):
+    """The online phase of a reservoir round frees and reuses the heap frame by frame (no
+    trim); once refinement reads views back, the heap views it evicts are handed back."""
+    from oscd_core.change import spill
+
+    trims = []
+    monkeypatch.setattr(spill, "release_free_memory", lambda: trims.append(1) or True)
+    g, cams, _ = wall_state
+    frames, poses = _long_round(g, cams, 20)
+    det, _ = _run(g, frames, poses, 5, tmp_path, reservoir_views=4, refine_block_views=0)
+    assert det.state.cache.stats["spilled"] > 0 and det.state.cache.stats["loads"] == 0 and not trims
+    det.refine(40)
+    assert det.state.cache.stats["loads"] > 0 and 0 < len(trims) <= 5   # one per heap view evicted at most
+    assert all(v._mapped for v in det.state.views if v.hot and v._file is not None and "val" in v.__dict__)
+
+
 def test_refinement_of_a_spilled_round_reads_each_view_once_per_pass(wall_state, tmp_path):
     g, cams, _ = wall_state
     frames, poses = _long_round(g, cams, 16)

@@ -70,6 +70,7 @@ class ChangeView:
     _file: str | None = field(default=None, repr=False, compare=False)
     _layout: list | None = field(default=None, repr=False, compare=False)
     _file_bytes: int = field(default=0, repr=False, compare=False)
+    _mapped: bool = field(default=False, repr=False, compare=False)   # arrays are views of the spilled file
 
     def __getattr__(self, name: str):
         # only called when normal lookup fails: the arrays of a spilled view are read back
@@ -154,6 +155,7 @@ class ChangeView:
         if s.get("_file") is not None:
             for a in ARRAYS:
                 s.pop(a, None)
+            s["_mapped"] = False
         return s
 
     def __setstate__(self, s):

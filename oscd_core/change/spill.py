@@ -44,6 +44,7 @@ import numpy as np
 import torch
 
 from ..errors import OscdError
+from ..runtime import release_free_memory
 
 if TYPE_CHECKING:
     from .representation import ChangeView
@@ -86,6 +87,7 @@ class ViewCache:
         self._pending: dict[int, Future] = {}
         self._pool: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
+        self._heap_freed = False
         self._finalizer: weakref.finalize | None = None
 
     # -- registration and recency --------------------------------------------------------
@@ -166,9 +168,12 @@ class ViewCache:
     def _evict(self, view: "ChangeView") -> None:
         if view._file is None:
             self._write(view)
+        on_heap = not view._mapped
         for name in ARRAYS:
             view.__dict__.pop(name, None)
         view._W = view._WT = None
+        view._mapped = False
+        self._heap_freed |= on_heap
 
     def flush(self) -> None:
         """Write every hot view not yet on disk (before pickling a spilled round)."""
@@ -203,9 +208,16 @@ class ViewCache:
             for name, dt, n, off in view._layout:
                 a = buf[off:off + n * np.dtype(dt).itemsize].view(dt)
                 view.__dict__[name] = torch.from_numpy(a)
+        view._mapped = True
         self.stats["loads"] += 1
         self.stats["bytes_read"] += view._file_bytes
         self.touch(view)
+        if self._heap_freed:
+            # a view the detector built (heap) made room for a mapped one: nothing will reuse
+            # its ~27 MB of heap, which the tuned allocator would keep resident (the online
+            # phase, which never reads back, frees and reuses the heap frame by frame)
+            release_free_memory()
+            self._heap_freed = False
 
     def prefetch(self, views: list["ChangeView"]) -> None:
         """Read the spilled ones of `views` in a background thread (each at most once, at
