@@ -66,7 +66,7 @@ def run_rounds(site_dir: Path, store: Path, site_id: str, change, refine_steps: 
     rounds' changes only, `oscd_core.eval.campaign`), the update's held-out PSNR and
     counts, seconds, and the store's growth (MiB on disk)."""
     from flows import campaign
-    from oscd_core.eval.campaign import stale_change_rate, stale_regions
+    from oscd_core.eval.campaign import stale_change_rate, stale_change_rate_by_kind, stale_regions
     from oscd_core.synthetic import load_manifest
     from storage import CampaignStore
 
@@ -88,6 +88,7 @@ def run_rounds(site_dir: Path, store: Path, site_id: str, change, refine_steps: 
         row = {"round": k, "f1": res.get("f1"), "miou": res.get("miou"), "f1_online": res.get("f1_online"),
                "miou_online": res.get("miou_online"), "frames": res["frames"], "localised": res["localised"],
                "stale_rate": stale_change_rate(masks, stale_regions(site_dir, k)),
+               "stale_by_kind": stale_change_rate_by_kind(masks, site_dir, k),
                "update_psnr": upd.get("psnr_heldout"), "update_psnr_before": upd.get("psnr_heldout_before"),
                "update_s": upd.get("seconds"), "removed": upd.get("removed"), "added": upd.get("added"),
                "adapted": upd.get("adapted"), "store_growth_mib": round((site.disk_bytes() - size0) / 2 ** 20, 3),

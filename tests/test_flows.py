@@ -305,3 +305,18 @@ def test_failed_update_rerun_skips_detection(tmp_path, monkeypatch):
         states.setdefault(t.name.rsplit("-", 1)[0], []).append(t.state_name)
     assert sorted(states["detect-online"]) == ["Cached", "Completed"]
     assert sorted(states["update-scene"]) == ["Completed", "Failed"]
+
+
+def test_stale_rate_by_kind_splits_the_earlier_rounds_changes():
+    from oscd_core.eval.campaign import stale_change_rate, stale_change_rate_by_kind, stale_regions
+
+    site = ch.tiny_site()
+    whole = stale_regions(site, 2)
+    by_kind = stale_change_rate_by_kind(whole, site, 2)          # every stale pixel flagged
+    assert by_kind and set(by_kind) <= {"added", "removed", "moved", "surface"}
+    total = stale_change_rate(whole, whole)
+    assert all(0 < v <= total for v in by_kind.values())
+    kind = next(iter(by_kind))
+    only = stale_regions(site, 2, kind)                            # flag one kind's regions only
+    assert stale_change_rate_by_kind(only, site, 2)[kind] == pytest.approx(by_kind[kind])
+    assert stale_change_rate(only, whole) == pytest.approx(by_kind[kind])

@@ -41,14 +41,15 @@ def box_hull(cam: Camera, box: Mapping) -> np.ndarray:
     return out.astype(bool)
 
 
-def stale_regions(site: str | Path, k: int) -> dict[str, np.ndarray]:
-    """Per frame of round k (by stem): the pixels that only earlier rounds' changes cover."""
+def stale_regions(site: str | Path, k: int, kind: str | None = None) -> dict[str, np.ndarray]:
+    """Per frame of round k (by stem): the pixels that only earlier rounds' changes cover
+    (only those of one `kind` of change: added, removed, moved, surface)."""
     site = Path(site)
     manifest = load_manifest(site)
     rnd = next(r for r in manifest["rounds"] if r["round"] == k)
     model = read_colmap_model(site / rnd["inference_dir"] / "sparse_gt")
     gt = load_gt_masks(site / rnd["gt_mask_dir"])
-    earlier = [c for c in manifest["changes"] if c["round"] < k]
+    earlier = [c for c in manifest["changes"] if c["round"] < k and (kind is None or c["kind"] == kind)]
     out = {}
     for name, cam in model.cameras.items():
         stem = Path(name).stem
@@ -80,3 +81,10 @@ def stale_change_rate(masks: Mapping[str, np.ndarray], stale: Mapping[str, np.nd
                            interpolation=cv2.INTER_NEAREST) > 0
         flagged += int((m & region).sum())
     return flagged / total if total else 0.0
+
+
+def stale_change_rate_by_kind(masks: Mapping[str, np.ndarray], site: str | Path, k: int) -> dict[str, float]:
+    """`stale_change_rate` of round k per kind of the earlier rounds' changes (the kinds'
+    regions overlap where their objects do)."""
+    kinds = sorted({c["kind"] for c in load_manifest(Path(site))["changes"] if c["round"] < k})
+    return {kind: stale_change_rate(masks, stale_regions(site, k, kind)) for kind in kinds}
