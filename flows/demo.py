@@ -32,7 +32,8 @@ DEMO_PRESETS: dict[str, dict[str, Any]] = {
              "change": {"preset": "cpu", "pose": {"min_inliers": 20}}, "refine_steps": 300,
              # the scene update at the scale of a 160x120 site: fewer seeds and new Gaussians
              "update": {"preset": "cpu", "max_new_points": 1500, "selective_max_gaussians": 4000,
-                        "selective_iterations": 200, "global_iterations": 60}},
+                        "selective_iterations": 200, "global_iterations": 60, "selective_steps_per_frame": None,
+                        "global_steps_per_frame": None}},
     # the smallest: for tests of the demo command itself
     "tiny": {"synth": "tiny", "capture": {},
              "train": {"preset": "test", "iterations": 150, "max_side": 96, "densify_from": 50,

@@ -669,9 +669,9 @@ def test_long_round_draws_from_a_reservoir_that_stays_in_ram(wall_state, tmp_pat
     assert torch.equal(a.state.d, b.state.d) and all(np.array_equal(on_a[n], on_b[n]) for n in on_a)
 
 
-def test_heap_of_evicted_views_goes_back_only_when_views_are_read_back(wall_state, tmp_path, monkeypatch):
-    """The online phase of a reservoir round frees and reuses the heap frame by frame (no
-    trim); once refinement reads views back, the heap views it evicts are handed back."""
+def test_heap_of_evicted_views_goes_back_to_the_os(wall_state, tmp_path, monkeypatch):
+    """Online, the heap of evicted views is handed back once per 8 of them (a new view mostly
+    reuses it); once refinement reads views back, at once (nothing reuses it)."""
     from oscd_core.change import spill
 
     trims = []
@@ -679,9 +679,11 @@ def test_heap_of_evicted_views_goes_back_only_when_views_are_read_back(wall_stat
     g, cams, _ = wall_state
     frames, poses = _long_round(g, cams, 20)
     det, _ = _run(g, frames, poses, 5, tmp_path, reservoir_views=4, refine_block_views=0)
-    assert det.state.cache.stats["spilled"] > 0 and det.state.cache.stats["loads"] == 0 and not trims
+    spilled = det.state.cache.stats["spilled"]
+    assert spilled >= 8 and det.state.cache.stats["loads"] == 0 and len(trims) == spilled // 8
+    online = len(trims)
     det.refine(40)
-    assert det.state.cache.stats["loads"] > 0 and 0 < len(trims) <= 5   # one per heap view evicted at most
+    assert det.state.cache.stats["loads"] > 0 and 0 < len(trims) - online <= 5   # at most one per hot heap view
     assert all(v._mapped for v in det.state.views if v.hot and v._file is not None and "val" in v.__dict__)
 
 

@@ -271,3 +271,13 @@ def test_colour_fit_leaves_unseen_gaussians_exactly_as_they_were():
     moved = (fit.delta != 0).any(1)
     assert moved.any() and not (moved & ~supervised).any()
     assert fit.delta[moved].mean() < 0                  # the targets are darker
+
+
+def test_schedule_budgets_steps_per_training_frame_up_to_the_caps():
+    cpu = UpdateConfig.preset("cpu")
+    few, many = cpu.schedule(5), cpu.schedule(40)
+    assert (few.selective_iterations, few.global_iterations) == (300, 100)
+    assert (many.selective_iterations, many.global_iterations) == (cpu.selective_iterations, cpu.global_iterations)
+    assert few.schedule(40).selective_iterations == 300          # a resolved schedule stays as it is
+    gpu = UpdateConfig.preset("gpu").schedule(5)
+    assert (gpu.selective_iterations, gpu.global_iterations) == (3000, 1000)

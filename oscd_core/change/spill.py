@@ -87,7 +87,7 @@ class ViewCache:
         self._pending: dict[int, Future] = {}
         self._pool: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
-        self._heap_freed = False
+        self._heap_freed = 0          # heap-backed views evicted since the last release_free_memory
         self._finalizer: weakref.finalize | None = None
 
     # -- registration and recency --------------------------------------------------------
@@ -173,7 +173,13 @@ class ViewCache:
             view.__dict__.pop(name, None)
         view._W = view._WT = None
         view._mapped = False
-        self._heap_freed |= on_heap
+        if on_heap:
+            self._heap_freed += 1
+            if self._heap_freed >= max(8, self.capacity // 2):
+                # online, a new view's arrays mostly reuse the heap an evicted one freed, but their
+                # sizes differ, so over hundreds of frames the kept heap fragments and grows
+                release_free_memory()
+                self._heap_freed = 0
 
     def flush(self) -> None:
         """Write every hot view not yet on disk (before pickling a spilled round)."""
@@ -214,10 +220,9 @@ class ViewCache:
         self.touch(view)
         if self._heap_freed:
             # a view the detector built (heap) made room for a mapped one: nothing will reuse
-            # its ~27 MB of heap, which the tuned allocator would keep resident (the online
-            # phase, which never reads back, frees and reuses the heap frame by frame)
+            # its ~27 MB of heap, which the tuned allocator would keep resident
             release_free_memory()
-            self._heap_freed = False
+            self._heap_freed = 0
 
     def prefetch(self, views: list["ChangeView"]) -> None:
         """Read the spilled ones of `views` in a background thread (each at most once, at

@@ -50,7 +50,12 @@ class UpdateConfig(BaseModel):
     uncovered_residual: float = Field(0.1, description="... and the frame differs from the reference's render there "
                                                        "by at least this (mean |I − R| over RGB)")
     # --- 3. selective reconstruction
-    selective_iterations: int = Field(600, description="training steps of the new Gaussians alone on I·dilate(M)")
+    selective_iterations: int = Field(600, description="training steps of the new Gaussians alone on I·dilate(M) "
+                                                       "(at most; see selective_steps_per_frame)")
+    selective_steps_per_frame: int | None = Field(60, description="selective steps per training frame, capped by "
+                                                                "selective_iterations (None: always that many). "
+                                                                "Few frames of one path constrain the new geometry "
+                                                                "little: more steps there fit them and not the site")
     selective_background: Literal["black", "reference"] = Field(
         "reference", description="what the new Gaussians are composited over in the selective reconstruction: "
                              "'black' against I·dilate(M) (the official code), 'reference' = the reference's "
@@ -79,7 +84,10 @@ class UpdateConfig(BaseModel):
     remnant_fraction: float = Field(0.5, description="ours: ... removed when this share of them is removed")
     remnant_passes: int = Field(3, description="ours: rounds of the remnant rule (0: off)")
     # --- 5. restricted global optimisation
-    global_iterations: int = Field(300, description="steps of the merged scene on all training frames")
+    global_iterations: int = Field(300, description="steps of the merged scene on all training frames (at most; "
+                                                    "see global_steps_per_frame)")
+    global_steps_per_frame: int | None = Field(20, description="global steps per training frame, capped by "
+                                                             "global_iterations (None: always that many)")
     active_min_weight: float = Field(1.0 / 255, description="a Gaussian with this weight at a dilated changed "
                                                             "pixel in any view is 'in the changed region'")
     freeze_unchanged: bool = Field(True, description="Gaussians outside the changed region keep their geometry "
@@ -107,16 +115,28 @@ class UpdateConfig(BaseModel):
     device: str = "cpu"
     seed: int = 0
 
+    def schedule(self, n_frames: int) -> "UpdateConfig":
+        """This config with the selective and global step counts of a round of `n_frames`
+        training frames (per-frame budgets capped by the iteration fields)."""
+        def steps(cap: int, per_frame: int | None) -> int:
+            return cap if per_frame is None else min(cap, per_frame * max(1, n_frames))
+
+        return self.model_copy(update={
+            "selective_iterations": steps(self.selective_iterations, self.selective_steps_per_frame),
+            "global_iterations": steps(self.global_iterations, self.global_steps_per_frame),
+            "selective_steps_per_frame": None, "global_steps_per_frame": None})
+
     @classmethod
     def preset(cls, name: str, **overrides) -> "UpdateConfig":
         return cls(**{**preset_values(UPDATE_PRESETS, name, "update"), **overrides})
 
 
 UPDATE_PRESETS: dict[str, dict] = {
-    # 2-core CPU: 320-px frames, 600 selective + 300 global steps, our rules
+    # 2-core CPU: 320-px frames, 60 selective + 20 global steps per training frame (at most 600 + 300), our rules
     "cpu": {},
     # data-centre GPU: full-size frames, the paper's budget, our rules
     "gpu": {"max_side": 1008, "selective_iterations": 3000, "global_iterations": 1000, "carve_samples": 2000,
+            "selective_steps_per_frame": None, "global_steps_per_frame": None,
             "max_new_points": 20_000, "selective_max_gaussians": 200_000, "opacity_reset_at": 500,
             "densify_every": 100, "densify_from": 100, "feature_preset": "gpu", "backend": "gsplat",
             "device": "cuda"},

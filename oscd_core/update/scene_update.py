@@ -82,6 +82,7 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
     cfg = UpdateConfig.preset(config) if isinstance(config, str) else config
     if not frames:
         raise InputError("update_scene needs at least one localised frame")
+    cfg = cfg.schedule(len(frames))
     if len(reference) == 0:
         raise InputError("update_scene: the reference has no Gaussians")
     if isinstance(masks, Mapping):
@@ -184,7 +185,8 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
     removed_ids, added_ids, adapted_ids, reshaped_ids = _id_diff(source, result)
     info = {"changed_pixels": n_changed, "uncovered_pixels": int(sum(u.sum() for u in uncovered)), "seed_points": dict(seeds.source), "new_after_selective": len(new),
             "removed_by_rule": int(removed.sum()), "active": int(active.sum()), "replay_views": len(replay),
-            "gaussians": len(result), "rule": cfg.removal_rule}
+            "gaussians": len(result), "rule": cfg.removal_rule,
+            "steps": {"selective": cfg.selective_iterations, "global": cfg.global_iterations}}
     log.info("update: %d removed, %d added, %d colour-adapted, %d reshaped; %d Gaussians; %.1f s",
              len(removed_ids), len(added_ids), len(adapted_ids), len(reshaped_ids), len(result), t["total"])
     return UpdateResult(result, removed_ids, added_ids, adapted_ids, reshaped_ids, nid,
