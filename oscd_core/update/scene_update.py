@@ -1,8 +1,9 @@
 """`update_scene`: the change-guided scene update R_ref → R_inf (METHOD.md §5), one entry.
 
-masks (dilate / erode) → seed points of the new geometry → selective reconstruction of
-the new Gaussians → removal of reference Gaussians whose surface is gone → merge →
-restricted global optimisation. Returns the updated Gaussians and a record of what
+masks (dilate / erode) → the reference's colours fitted to the round's lighting → seed
+points of the new geometry (changes and parts the reference does not cover) → selective
+reconstruction of the new Gaussians → removal of reference Gaussians whose surface is
+gone → merge → restricted global optimisation. Returns the updated Gaussians and a record of what
 happened (ids removed / added / colour-adapted, seconds per step).
 """
 
@@ -22,9 +23,9 @@ from ..gaussians import Gaussians
 from ..camera import scene_extent
 from ..recon.train import resize_view
 from ..render import rasterize
+from .appearance import fit_colors
 from .config import UpdateConfig
 from .masks import resize_mask, uncovered_pixels, update_masks
-from .appearance import fit_colors
 from .optimise import changed_region, optimise_merged, replay_views
 from .removal import select_removed
 from .seed import seed_new_geometry
@@ -183,7 +184,8 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
     t["total"] = time.perf_counter() - t0
 
     removed_ids, added_ids, adapted_ids, reshaped_ids = _id_diff(source, result)
-    info = {"changed_pixels": n_changed, "uncovered_pixels": int(sum(u.sum() for u in uncovered)), "seed_points": dict(seeds.source), "new_after_selective": len(new),
+    info = {"changed_pixels": n_changed, "uncovered_pixels": int(sum(u.sum() for u in uncovered)),
+            "seed_points": dict(seeds.source), "new_after_selective": len(new),
             "removed_by_rule": int(removed.sum()), "active": int(active.sum()), "replay_views": len(replay),
             "gaussians": len(result), "rule": cfg.removal_rule,
             "steps": {"selective": cfg.selective_iterations, "global": cfg.global_iterations}}
