@@ -1,4 +1,4 @@
-"""Appearance adaptation of the kept Gaussians (METHOD.md §5, step 5; issue 11).
+"""Appearance adaptation of the kept Gaussians (METHOD.md §5; issue 11; step 1b of `update_scene`).
 
 With the geometry fixed, a render is linear in the Gaussians' colours: a pixel is
 m(p) = Σᵢ w(p, i)·cᵢ (the fusion's sparse blending weights, `render.blend_weights`).
