@@ -44,26 +44,37 @@ def box_hull(cam: Camera, box: Mapping) -> np.ndarray:
 def stale_regions(site: str | Path, k: int, kind: str | None = None) -> dict[str, np.ndarray]:
     """Per frame of round k (by stem): the pixels that only earlier rounds' changes cover
     (only those of one `kind` of change: added, removed, moved, surface)."""
+    return stale_regions_by_kind(site, k, [kind])[kind]
+
+
+def stale_regions_by_kind(site: str | Path, k: int, kinds: list[str | None] | None = None
+                          ) -> dict[str | None, dict[str, np.ndarray]]:
+    """`stale_regions` for each of `kinds` (None in the list: every kind; default: each
+    kind of the earlier rounds' changes), reading the round's model and GT masks once."""
     site = Path(site)
     manifest = load_manifest(site)
     rnd = next(r for r in manifest["rounds"] if r["round"] == k)
     model = read_colmap_model(site / rnd["inference_dir"] / "sparse_gt")
     gt = load_gt_masks(site / rnd["gt_mask_dir"])
-    earlier = [c for c in manifest["changes"] if c["round"] < k and (kind is None or c["kind"] == kind)]
-    out = {}
+    earlier = [c for c in manifest["changes"] if c["round"] < k]
+    if kinds is None:
+        kinds = sorted({c["kind"] for c in earlier})
+    out: dict[str | None, dict[str, np.ndarray]] = {kind: {} for kind in kinds}
     for name, cam in model.cameras.items():
         stem = Path(name).stem
-        m = np.zeros((cam.height, cam.width), bool)
-        for c in earlier:
-            for key in ("box_before", "box_after"):
-                if c.get(key):
-                    m |= box_hull(cam, c[key])
         g = gt.get(stem)
-        if g is not None:
-            if g.shape != m.shape:
-                g = cv2.resize(g.astype(np.uint8), (m.shape[1], m.shape[0]), interpolation=cv2.INTER_NEAREST) > 0
-            m &= ~g
-        out[stem] = m
+        if g is not None and g.shape != (cam.height, cam.width):
+            g = cv2.resize(g.astype(np.uint8), (cam.width, cam.height), interpolation=cv2.INTER_NEAREST) > 0
+        for kind in kinds:
+            m = np.zeros((cam.height, cam.width), bool)
+            for c in earlier:
+                if kind is None or c["kind"] == kind:
+                    for key in ("box_before", "box_after"):
+                        if c.get(key):
+                            m |= box_hull(cam, c[key])
+            if g is not None:
+                m &= ~g
+            out[kind][stem] = m
     return out
 
 
@@ -86,5 +97,4 @@ def stale_change_rate(masks: Mapping[str, np.ndarray], stale: Mapping[str, np.nd
 def stale_change_rate_by_kind(masks: Mapping[str, np.ndarray], site: str | Path, k: int) -> dict[str, float]:
     """`stale_change_rate` of round k per kind of the earlier rounds' changes (the kinds'
     regions overlap where their objects do)."""
-    kinds = sorted({c["kind"] for c in load_manifest(Path(site))["changes"] if c["round"] < k})
-    return {kind: stale_change_rate(masks, stale_regions(site, k, kind)) for kind in kinds}
+    return {kind: stale_change_rate(masks, regions) for kind, regions in stale_regions_by_kind(site, k).items()}
