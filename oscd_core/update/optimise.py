@@ -22,7 +22,7 @@ from tqdm.auto import tqdm
 
 from ..camera import Camera
 from ..gaussians import Gaussians
-from ..recon.losses import l1, photometric_loss, ssim_map
+from ..recon.losses import photometric_loss, ssim_map
 from ..recon.train import Trainer
 from ..render import blend_weights, rasterize
 from .config import UpdateConfig
