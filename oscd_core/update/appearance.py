@@ -18,6 +18,7 @@ the adapted colours stay ≥ 0).
 from __future__ import annotations
 
 import logging
+import warnings
 from dataclasses import dataclass, replace
 from typing import Sequence
 
@@ -26,7 +27,7 @@ import torch
 
 from ..camera import Camera
 from ..gaussians import C0, Gaussians
-from ..render import blend_weights, rasterize
+from ..render import blend_weights
 
 log = logging.getLogger(__name__)
 
@@ -44,35 +45,47 @@ class ColorFit:
 
 
 def _system(g: Gaussians, cols: torch.Tensor, targets: Sequence[torch.Tensor], cameras: Sequence[Camera],
-            keep: Sequence[np.ndarray], min_weight: float, min_alpha: float, backend: str):
+            keep: Sequence[np.ndarray], min_weight: float, min_alpha: float):
     """Per view W (kept pixels × adapted Gaussians, CSR float64), its transpose and the
-    residual I − R at the kept pixels (those of `keep` whose render has alpha ≥ min_alpha)."""
+    residual I − R at the kept pixels (those of `keep` whose render has alpha ≥ min_alpha).
+    One rasterisation per view: its blending weights give the render, its alpha and W."""
     col_of = torch.full((len(g),), -1, dtype=torch.int64)
     col_of[cols] = torch.arange(len(cols))
+    ones = torch.ones(len(g), 1, dtype=g.means.dtype)
     mats = []
     with torch.no_grad():
         for target, cam, k in zip(targets, cameras, keep):
-            out = rasterize(g, cam, backend=backend)
-            kp = torch.from_numpy(np.ascontiguousarray(k, bool).reshape(-1)) & (out.alpha.reshape(-1) >= min_alpha)
+            bw = blend_weights(g, cam)
+            center = torch.as_tensor(cam.center, dtype=g.means.dtype)
+            rgba = bw.render(torch.cat([g.colors(center), ones], 1).double()).reshape(-1, 4)
+            kp = torch.from_numpy(np.ascontiguousarray(k, bool).reshape(-1)) & (rgba[:, 3] >= min_alpha)
             if not bool(kp.any()):
                 continue
-            render = out.color.reshape(-1, 3).double()
-            bw = blend_weights(g, cam, min_weight=min_weight)
             c = col_of[bw.gaussian]
-            use = kp[bw.pixel] & (c >= 0)
+            use = kp[bw.pixel] & (c >= 0) & (bw.weight >= min_weight)
             rows_px = torch.nonzero(kp).squeeze(1)
             row_of = torch.full((kp.numel(),), -1, dtype=torch.int64)
             row_of[rows_px] = torch.arange(len(rows_px))
-            idx = torch.stack([row_of[bw.pixel[use]], c[use]])
-            w = torch.sparse_coo_tensor(idx, bw.weight[use].double(), (len(rows_px), len(cols))).coalesce()
-            residual = target.reshape(-1, 3).double()[rows_px] - render[rows_px]
-            mats.append((w.to_sparse_csr(), w.t().coalesce().to_sparse_csr(), residual))
+            r, cc, w = row_of[bw.pixel[use]], c[use], bw.weight[use].double()
+            # the triples come sorted by pixel, a Gaussian at most once per pixel: CSR rows as
+            # they are, the transpose by a stable sort of the columns
+            n_r, n_c = len(rows_px), len(cols)
+            crow = torch.zeros(n_r + 1, dtype=torch.int64)
+            crow[1:] = torch.cumsum(torch.bincount(r, minlength=n_r), 0)
+            ot = torch.argsort(cc, stable=True)
+            crow_t = torch.zeros(n_c + 1, dtype=torch.int64)
+            crow_t[1:] = torch.cumsum(torch.bincount(cc, minlength=n_c), 0)
+            warnings.filterwarnings("ignore", message="Sparse (CSR tensor support|invariant checks)")
+            W = torch.sparse_csr_tensor(crow, cc, w, (n_r, n_c))
+            WT = torch.sparse_csr_tensor(crow_t, r[ot], w[ot], (n_c, n_r))
+            residual = target.reshape(-1, 3).double()[rows_px] - rgba[rows_px, :3]
+            mats.append((W, WT, residual))
     return mats
 
 
 def fit_colors(g: Gaussians, rows: torch.Tensor, targets: Sequence[torch.Tensor], cameras: Sequence[Camera],
                keep: Sequence[np.ndarray], prior: float = 0.3, iterations: int = 40, min_weight: float = 1e-3,
-               min_alpha: float = 0.5, backend: str = "numba", tolerance: float = 1e-4) -> ColorFit:
+               min_alpha: float = 0.5, tolerance: float = 1e-4) -> ColorFit:
     """Adapt the DC colour of `rows` (N bool) to `targets` (H×W×3 in [0, 1]) at the
     `keep` pixels (H×W bool per view, e.g. outside the dilated changes).
 
@@ -85,7 +98,7 @@ def fit_colors(g: Gaussians, rows: torch.Tensor, targets: Sequence[torch.Tensor]
     zero = torch.zeros(len(g), 3)
     if len(cols) == 0 or iterations <= 0:
         return ColorFit(g, zero, 0, 0.0)
-    mats = _system(g, cols, targets, cameras, keep, min_weight, min_alpha, backend)
+    mats = _system(g, cols, targets, cameras, keep, min_weight, min_alpha)
     if not mats:
         return ColorFit(g, zero, 0, 0.0)
     n = len(cols)

@@ -123,8 +123,7 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
     source = reference
     if cfg.adapt_color and cfg.color_fit_iterations > 0:
         reference = fit_colors(reference, torch.ones(len(reference), dtype=torch.bool), images, cams,
-                               [~m for m in dil], cfg.color_fit_prior, cfg.color_fit_iterations,
-                               backend=cfg.backend).gaussians
+                               [~m for m in dil], cfg.color_fit_prior, cfg.color_fit_iterations).gaussians
     t["colors"] = time.perf_counter() - t1
 
     # 2. seed points of the new geometry
