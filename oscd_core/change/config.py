@@ -104,7 +104,11 @@ class FusionConfig(BaseModel):
                                       "online round's and its refinement's budget, (n_iter + "
                                       "refine_steps_per_view) × the views)")
     path: Literal["sparse", "autograd"] = Field("sparse", description="sparse blending weights or the rasteriser")
-    min_weight: float = Field(1e-3, description="blending weights below this are dropped from W_view")
+    min_weight: float = Field(1e-3, description="blending weights below this are dropped from W_view (the "
+                              "sparse path's one approximation of the rasteriser). The cpu/gpu presets use 3e-3: "
+                              "83 % of the entries at 1e-3 (0.7 % of the weight), so the fusion steps, the "
+                              "render's export and a view's bytes shrink by a sixth at the same F1 (dev and real "
+                              "suites, README)")
     seed: int = 0
     hot_views: int = Field(32, ge=0, description="views whose cue and sparse weights stay in RAM (least recently "
                            "used out first); the others are spilled to a scratch folder and read back when drawn, "
@@ -214,7 +218,7 @@ PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "offline_steps": 300
                 "refine_block_views": 0}
 #: this project's masks and refinement (chosen on the dev and real suites together, README)
 OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "refine_steps": None, "refine_steps_per_view": 25,
-              "offline_steps": None}
+              "offline_steps": None, "min_weight": 3e-3}
 
 CHANGE_PRESETS: dict[str, dict] = {
     # 2-core CPU (the default): frames up to 640 px (the 320x240 dev suite at full size), the
