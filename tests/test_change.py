@@ -171,6 +171,34 @@ def test_fused_cue_mask_rule_averages_the_change_map_with_the_frame_cue(wall_sta
         st.mask(0, "vote")
 
 
+def test_pixels_the_survey_never_saw_are_not_flagged(wall_state):
+    """Where R_ref has no surface (alpha below min_reference_alpha) a high cue is not a change:
+    the wall's right part is cut away, the cue is high there and on the changed square."""
+    g, cams, cues = wall_state
+    keep = g.means[:, 0] < 0.6
+    hole = g.select(keep)
+    probe = _state(hole, cams, cues, min_weight=1e-3)
+    bare = [probe.reference_alpha(i).numpy() < 0.2 for i in range(len(cams))]
+    high = []
+    for (cue, inside), b in zip(cues, bare):
+        assert b[:, W - 8:].mean() > 0.9 and 0.1 < b.mean() < 0.5 and not b[inside].any()  # cut away, not the square
+        c = cue.clone().reshape(H, W)
+        c[torch.from_numpy(b)] = 1.7
+        high.append((c.reshape(-1), inside))
+    base = {"min_weight": 1e-3, "mask_rule": "fused_cue", "cue_weight": 0.75}
+    on = _state(hole, cams, high, **base, min_reference_alpha=0.2)
+    off = _state(hole, cams, high, **base)
+    for st in (on, off):
+        fusion.optimise(st, 60)
+    for i in range(len(cams)):
+        a, b = on.mask(i), off.mask(i)
+        assert not a[bare[i]].any() and b[bare[i]].mean() > 0.9    # flagged only without the rule
+        assert np.array_equal(a[~bare[i]], b[~bare[i]])            # nothing else changes
+        assert a[cues[i][1]].mean() > 0.9                          # the changed square still is
+    assert ChangeConfig.preset("cpu").fusion.min_reference_alpha == 0.2
+    assert ChangeConfig.preset("paper").fusion.min_reference_alpha == 0.0
+
+
 # ---------------------------------------------------------------------------------------
 # cues and plug-ins
 # ---------------------------------------------------------------------------------------

@@ -85,6 +85,13 @@ class FusionConfig(BaseModel):
         "fused map the multi-view consistency")
     cue_weight: float = Field(0.5, ge=0.0, le=1.0, description="'fused_cue': weight of the frame's own cue C/2 "
                               "(0: the fused map alone; 1: the pairwise cue alone)")
+    min_reference_alpha: float = Field(0.0, ge=0.0, le=1.0, description="pixels where R_ref's accumulated "
+                                       "opacity (the row sum of W_view) is below this are outside what the survey "
+                                       "saw: a trained 3DGS covers every surveyed pixel, so the frame's content "
+                                       "there cannot be compared with anything; such pixels are never flagged "
+                                       "(0: off, the paper). The cpu/gpu presets use 0.2: on the dev suite "
+                                       "+0.017 mean online F1, the real sites unchanged (0.3 and more cost F1 "
+                                       "there), README")
     regulariser: bool = Field(True, description="the log(1 + mean(M)^2) term of L_SSF (False: paper's ablation)")
     n_iter: int = Field(16, description="Adam steps per incoming frame (paper: 16; speed/accuracy knob)")
     current_frame_prob: float = Field(1 / 3, description="probability that a step uses the current frame")
@@ -218,7 +225,7 @@ PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "offline_steps": 300
                 "refine_block_views": 0}
 #: this project's masks and refinement (chosen on the dev and real suites together, README)
 OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "refine_steps": None, "refine_steps_per_view": 25,
-              "offline_steps": None, "min_weight": 3e-3}
+              "offline_steps": None, "min_weight": 3e-3, "min_reference_alpha": 0.2}
 
 CHANGE_PRESETS: dict[str, dict] = {
     # 2-core CPU (the default): frames up to 640 px (the 320x240 dev suite at full size), the

@@ -230,15 +230,26 @@ class ChangeState:
 
     def mask(self, i: int, rule: str | None = None) -> np.ndarray:
         """Binary change mask at view i (H×W bool): m > threshold (`mask_rule` 'fused'), or
-        (1 − w)·m + w·C/2 > threshold with the view's own cue C and w = `cue_weight` ('fused_cue')."""
+        (1 − w)·m + w·C/2 > threshold with the view's own cue C and w = `cue_weight` ('fused_cue');
+        never at pixels where R_ref's opacity is below `min_reference_alpha` (unobserved)."""
         rule = rule or self.config.mask_rule
+        v = self.views[i]
         m = self.change_map(i)
         if rule == "fused_cue":
-            v, w = self.views[i], self.config.cue_weight
+            w = self.config.cue_weight
             m = (1.0 - w) * m + w * 0.5 * v.cue.reshape(v.height, v.width)
         elif rule != "fused":
             raise ValueError(f"unknown mask rule {rule!r}; choose 'fused' or 'fused_cue'")
-        return (m > self.config.mask_threshold).numpy()
+        mask = m > self.config.mask_threshold
+        if self.config.min_reference_alpha > 0:
+            mask &= self.reference_alpha(i) >= self.config.min_reference_alpha
+        return mask.numpy()
+
+    def reference_alpha(self, i: int) -> torch.Tensor:
+        """R_ref's accumulated opacity at view i (H×W): the row sums of W_view (the weights
+        kept, ≥ `min_weight`)."""
+        v = self.views[i]
+        return v.render(torch.ones(v.n_gaussians)).reshape(v.height, v.width)
 
     def masks(self, rule: str | None = None) -> dict[str, np.ndarray]:
         return {v.name: self.mask(i, rule) for i, v in enumerate(self.views)}
