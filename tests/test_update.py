@@ -281,3 +281,29 @@ def test_schedule_budgets_steps_per_training_frame_up_to_the_caps():
     assert few.schedule(40).selective_iterations == 300          # a resolved schedule stays as it is
     gpu = UpdateConfig.preset("gpu").schedule(5)
     assert (gpu.selective_iterations, gpu.global_iterations) == (3000, 1000)
+
+
+def test_new_gaussians_over_what_the_round_never_saw_are_found():
+    """unseen.unsupported_new: from a survey view, a new blob in front of ground that no
+    frame of the round saw is unsupported; one in front of ground the round saw is not, and
+    reference rows never are."""
+    from oscd_core.update.unseen import unseen_pixels, unsupported_new
+
+    rng = np.random.default_rng(3)
+    gr = ground(rng)
+    gr.ids = torch.arange(len(gr))
+    w, h = 120, 90
+    round_cams = [Camera.look_at([-1.6, y, 2.4], [-1.2, y, 0.0], [0, 0, 1], 0.9 * w, 0.9 * w, w / 2, h / 2, w, h)
+                  for y in (-0.3, 0.3)]
+    survey = [Camera.look_at([0.0, -3.0, 2.6], [0.0, 0.0, 0.0], [0, 0, 1], 0.9 * w, 0.9 * w, w / 2, h / 2, w, h)]
+    unseen = unseen_pixels(gr, round_cams, survey)
+    assert 0.05 < unseen[0].mean() < 0.9           # the survey view sees both parts of the ground
+    new = blob([[1.2, 0.0, 0.6], [-1.2, 0.0, 0.3]], [(1.0, 0.0, 0.0), (0.0, 1.0, 0.0)], [0.12, 0.12, 0.12])
+    both = Gaussians.concat([gr, new])
+    is_new = torch.zeros(len(both), dtype=torch.bool)
+    is_new[len(gr):] = True
+    drop = unsupported_new(both, is_new, survey, unseen, 0.5)
+    assert drop.tolist()[-2:] == [True, False]
+    assert not drop[:len(gr)].any()
+    none = unsupported_new(both, torch.zeros(len(both), dtype=torch.bool), survey, unseen, 0.5)
+    assert not none.any()

@@ -33,9 +33,10 @@ from ..gaussians import Gaussians
 from ..io import list_images, load_gt_masks, read_colmap_model, read_image
 from ..metrics import psnr, ssim
 from ..recon.train import TrainConfig, resize_view, train_reference
-from ..render import blend_weights, rasterize
+from ..render import rasterize
 from ..update import UpdateConfig, update_scene
 from ..update.masks import resize_mask
+from ..update.unseen import unseen_pixels
 
 log = logging.getLogger(__name__)
 
@@ -81,21 +82,6 @@ def image_scores(g: Gaussians, views: list[tuple[np.ndarray, Camera, np.ndarray]
                      "psnr_changed": _masked_psnr(out, image, mask),
                      "psnr_unchanged": _masked_psnr(out, image, ~mask)})
     return {k: _mean(r[k] for r in rows) for k in ("psnr", "ssim", "lpips", "psnr_changed", "psnr_unchanged")}
-
-
-def unseen_pixels(reference: Gaussians, inference_cams: list[Camera], reference_cams: list[Camera],
-                  min_weight: float = 1.0 / 255, max_seen: float = 0.05) -> list[np.ndarray]:
-    """Per reference view, the pixels (H×W bool) rendered (alpha > 0.5) almost only by
-    Gaussians that no inference camera sees (their accumulated weight < `max_seen`)."""
-    seen = torch.zeros(len(reference), dtype=torch.bool)
-    for cam in inference_cams:
-        seen[blend_weights(reference, cam, min_weight=min_weight).gaussian] = True
-    out = []
-    with torch.no_grad():
-        for cam in reference_cams:
-            r = rasterize(reference, cam, override_color=seen.float()[:, None], backend="numba")
-            out.append(((r.alpha > 0.5) & (r.color[..., 0] < max_seen)).numpy())
-    return out
 
 
 def _pooled_psnr(g: Gaussians, views, masks, backend: str) -> float | None:

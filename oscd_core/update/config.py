@@ -109,6 +109,11 @@ class UpdateConfig(BaseModel):
     replay_every: int = Field(4, description="every k-th global step also replays a reference view (0: no replay)")
     replay_weight: float = Field(0.5, description="weight of the replay loss")
     replay_active_alpha: float = Field(0.05, description="replay ignores pixels where changed-region Gaussians exceed this alpha")
+    unseen_max_weight: float = Field(0.5, ge=0.0, description="after the global step, new Gaussians whose "
+                                     "blending weights at the survey views' pixels that no frame of the round sees "
+                                     "sum above this (pixels of full weight) are dropped: nothing of the round "
+                                     "supports them there (unseen.unsupported_new; needs the reference cameras; "
+                                     "0: off)")
     # --- runtime
     sh_degree: int | None = Field(None, description="SH degree of the result (None: the reference's)")
     backend: str = "numba"
@@ -143,5 +148,6 @@ UPDATE_PRESETS: dict[str, dict] = {
     # the official code's rules at the `cpu` schedule (the benchmark's method (c))
     "paper": {"removal_rule": "paper", "erode_px": 0, "kernel_side": 0, "selective_background": "black", "freeze_unchanged": False, "reset_all_opacity": True, "opacity_reset_at": 50,
               "exposure_model": False, "replay_every": 0, "color_fit_iterations": 0, "fill_uncovered": False,
+              "unseen_max_weight": 0.0,
               "learn_new_positions": False},
 }

@@ -3,7 +3,8 @@
 masks (dilate / erode) → the reference's colours fitted to the round's lighting → seed
 points of the new geometry (changes and parts the reference does not cover) → selective
 reconstruction of the new Gaussians → removal of reference Gaussians whose surface is
-gone → merge → restricted global optimisation. Returns the updated Gaussians and a record of what
+gone → merge → restricted global optimisation → new Gaussians that cover, from the survey's
+views, what the round never saw are dropped. Returns the updated Gaussians and a record of what
 happened (ids removed / added / colour-adapted, seconds per step).
 """
 
@@ -30,6 +31,7 @@ from .optimise import changed_region, optimise_merged, replay_views
 from .removal import select_removed
 from .seed import seed_new_geometry
 from .selective import match_colors, new_gaussians, reconstruct_selected
+from .unseen import unseen_pixels, unsupported_new
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +81,8 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
     frames: (H×W×3 float image in [0, 1], Camera with pose) per frame; masks: one H×W
     bool refined change mask per frame (a list in frame order, or {frame index: mask};
     a missing frame has no change); next_id: the store's id high-water mark (new ids are
-    ≥ max(next_id, reference ids + 1)); reference_cameras: survey poses for replay."""
+    ≥ max(next_id, reference ids + 1)); reference_cameras: survey poses, for replay and
+    for dropping new Gaussians that cover what the round never saw (step 6)."""
     cfg = UpdateConfig.preset(config) if isinstance(config, str) else config
     if not frames:
         raise InputError("update_scene needs at least one localised frame")
@@ -170,22 +173,36 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
     active = changed_region(merged, cams, dil, cfg.active_min_weight)
     active[len(kept):] = True
     replay = []
-    if cfg.replay_every > 0 and reference_cameras:
+    work = [c.scaled(min(1.0, cfg.max_side / max(c.width, c.height))) for c in reference_cameras or ()]
+    if cfg.replay_every > 0 and work:
         changed_ref = removed.clone()
         changed_ref[~removed] = active[:len(kept)]
-        work = [c.scaled(min(1.0, cfg.max_side / max(c.width, c.height))) for c in reference_cameras]
         replay = replay_views(reference, changed_ref, new, work, cfg)
     t["merge"] = time.perf_counter() - t1
     t1 = time.perf_counter()
     result, nid, _ = optimise_merged(merged, active, images, cams, extent, cfg, nid, replay, progress)
     nid = max(nid, result.next_id())
     t["global"] = time.perf_counter() - t1
+
+    # 6. new Gaussians that cover, from the survey's views, what no frame of the round saw
+    t1 = time.perf_counter()
+    n_unsupported = 0
+    if cfg.unseen_max_weight > 0 and work:
+        unseen = unseen_pixels(source, cams, work)
+        new_rows = ~torch.isin(result.ids, source.ids)
+        drop = unsupported_new(result, new_rows, work, unseen, cfg.unseen_max_weight)
+        n_unsupported = int(drop.sum())
+        if n_unsupported:
+            result = result.select(~drop)
+            log.info("update: %d new Gaussians dropped: they cover survey pixels the round never saw", n_unsupported)
+    t["unseen"] = time.perf_counter() - t1
     t["total"] = time.perf_counter() - t0
 
     removed_ids, added_ids, adapted_ids, reshaped_ids = _id_diff(source, result)
     info = {"changed_pixels": n_changed, "uncovered_pixels": int(sum(u.sum() for u in uncovered)),
             "seed_points": dict(seeds.source), "new_after_selective": len(new),
             "removed_by_rule": int(removed.sum()), "active": int(active.sum()), "replay_views": len(replay),
+            "unsupported_new": n_unsupported,
             "gaussians": len(result), "rule": cfg.removal_rule,
             "steps": {"selective": cfg.selective_iterations, "global": cfg.global_iterations}}
     log.info("update: %d removed, %d added, %d colour-adapted, %d reshaped; %d Gaussians; %.1f s",

@@ -1,0 +1,55 @@
+"""What the round never saw (issue 11's fading check, and step 6 of `update_scene`).
+
+A round's frames see part of the site; the survey's other views see the rest. At a survey
+view, the pixels rendered almost only by reference Gaussians that no frame of the round
+sees are the site as the survey left it, and nothing of the round is evidence about them.
+New Gaussians that show up there from the survey's viewpoints are depth-ambiguous pieces
+of the round's new geometry (seen by the round's frames, placed where no frame can check
+them): `unsupported_new` finds them, `update_scene` drops them.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from ..camera import Camera
+from ..gaussians import Gaussians
+from ..render import blend_weights, rasterize
+
+
+def seen_by(g: Gaussians, cameras: Sequence[Camera], min_weight: float = 1.0 / 255) -> torch.Tensor:
+    """N bool: Gaussians with a blending weight ≥ min_weight at some pixel of some camera."""
+    seen = torch.zeros(len(g), dtype=torch.bool)
+    for cam in cameras:
+        seen[blend_weights(g, cam, min_weight=min_weight).gaussian] = True
+    return seen
+
+
+def unseen_pixels(reference: Gaussians, round_cams: Sequence[Camera], reference_cams: Sequence[Camera],
+                  min_weight: float = 1.0 / 255, max_seen: float = 0.05) -> list[np.ndarray]:
+    """Per reference view, the pixels (H×W bool) rendered (alpha > 0.5) almost only by
+    Gaussians that no round camera sees (their accumulated weight < `max_seen`)."""
+    seen = seen_by(reference, round_cams, min_weight)
+    out = []
+    with torch.no_grad():
+        for cam in reference_cams:
+            r = rasterize(reference, cam, override_color=seen.float()[:, None], backend="numba")
+            out.append(((r.alpha > 0.5) & (r.color[..., 0] < max_seen)).numpy())
+    return out
+
+
+def unsupported_new(g: Gaussians, new: torch.Tensor, reference_cams: Sequence[Camera],
+                    unseen: Sequence[np.ndarray], max_weight: float) -> torch.Tensor:
+    """N bool: rows of `new` whose blending weights summed over the `unseen` pixels of the
+    reference views exceed `max_weight` (in pixels of full weight)."""
+    hit = torch.zeros(len(g))
+    for cam, u in zip(reference_cams, unseen):
+        if not u.any():
+            continue
+        bw = blend_weights(g, cam)
+        sel = torch.from_numpy(np.ascontiguousarray(u).reshape(-1))[bw.pixel] & new[bw.gaussian]
+        hit.index_add_(0, bw.gaussian[sel], bw.weight[sel])
+    return new & (hit > max_weight)
