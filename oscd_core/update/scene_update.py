@@ -189,11 +189,12 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
     n_unsupported = 0
     if cfg.unseen_max_weight > 0 and work:
         unseen = unseen_pixels(source, cams, work)
-        new_rows = ~torch.isin(result.ids, source.ids)
-        drop = unsupported_new(result, new_rows, work, unseen, cfg.unseen_max_weight)
+        on_cpu = result.detach().to("cpu")
+        new_rows = ~torch.isin(on_cpu.ids, source.ids.cpu())
+        drop = unsupported_new(on_cpu, new_rows, work, unseen, cfg.unseen_max_weight)
         n_unsupported = int(drop.sum())
         if n_unsupported:
-            result = result.select(~drop)
+            result = result.select((~drop).to(result.device))
             log.info("update: %d new Gaussians dropped: they cover survey pixels the round never saw", n_unsupported)
     t["unseen"] = time.perf_counter() - t1
     t["total"] = time.perf_counter() - t0
