@@ -31,16 +31,21 @@ from .selective import phase_config
 log = logging.getLogger(__name__)
 
 
-def changed_region(gaussians: Gaussians, cameras: Sequence[Camera], masks: Sequence[np.ndarray],
+def changed_region(gaussians: Gaussians, cameras: Sequence[Camera], masks: Sequence[np.ndarray] | None,
                    min_weight: float) -> torch.Tensor:
-    """N bool: Gaussians with a blending weight ≥ min_weight at a masked pixel of any view."""
+    """N bool: Gaussians with a blending weight ≥ min_weight at a masked pixel of any view
+    (`masks` None: at any pixel, i.e. the Gaussians the cameras see)."""
     hit = torch.zeros(len(gaussians), dtype=torch.bool)
-    for cam, mask in zip(cameras, masks):
-        if not mask.any():
+    for i, cam in enumerate(cameras):
+        mask = None if masks is None else masks[i]
+        if mask is not None and not mask.any():
             continue
         bw = blend_weights(gaussians, cam, min_weight=min_weight)
-        m = torch.from_numpy(np.ascontiguousarray(mask, bool).reshape(-1))
-        hit[bw.gaussian[m[bw.pixel]]] = True
+        if mask is None:
+            hit[bw.gaussian] = True
+        else:
+            m = torch.from_numpy(np.ascontiguousarray(mask, bool).reshape(-1))
+            hit[bw.gaussian[m[bw.pixel]]] = True
     return hit
 
 

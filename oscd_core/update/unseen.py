@@ -18,21 +18,14 @@ import torch
 from ..camera import Camera
 from ..gaussians import Gaussians
 from ..render import blend_weights, rasterize
-
-
-def seen_by(g: Gaussians, cameras: Sequence[Camera], min_weight: float = 1.0 / 255) -> torch.Tensor:
-    """N bool: Gaussians with a blending weight ≥ min_weight at some pixel of some camera."""
-    seen = torch.zeros(len(g), dtype=torch.bool)
-    for cam in cameras:
-        seen[blend_weights(g, cam, min_weight=min_weight).gaussian] = True
-    return seen
+from .optimise import changed_region
 
 
 def unseen_pixels(reference: Gaussians, round_cams: Sequence[Camera], reference_cams: Sequence[Camera],
                   min_weight: float = 1.0 / 255, max_seen: float = 0.05) -> list[np.ndarray]:
     """Per reference view, the pixels (H×W bool) rendered (alpha > 0.5) almost only by
     Gaussians that no round camera sees (their accumulated weight < `max_seen`)."""
-    seen = seen_by(reference, round_cams, min_weight)
+    seen = changed_region(reference, round_cams, None, min_weight)   # what the round sees
     out = []
     with torch.no_grad():
         for cam in reference_cams:
