@@ -154,6 +154,76 @@ def test_state_pickles_and_continues(wall_state):
     assert all(np.array_equal(a, b) for a, b in zip(st.masks().values(), st2.masks().values()))
 
 
+# ---------------------------------------------------------------------------------------
+# online densification in weight space (oscd_core.change.densify)
+# ---------------------------------------------------------------------------------------
+def _coarse_wall():
+    """The wall with Gaussians too large for the square's outline (each straddles it)."""
+    g = _wall(12, 9)
+    g.log_scales = torch.full_like(g.log_scales, float(np.log(0.2)))
+    return g
+
+
+def test_a_split_partitions_the_weights_and_matches_a_dense_reference(wall_state):
+    from oscd_core.change.densify import split_step
+    from oscd_core.change.representation import change_values, ssf_loss
+
+    _, cams, cues = wall_state
+    g = _coarse_wall()
+    st = _state(g, cams, cues, split_min_fraction=0.2)
+    st.d = torch.from_numpy(np.random.default_rng(2).normal(0, 0.5, len(g)).astype(np.float32))
+    before = [st.change_map(i).clone() for i in range(3)]
+    alpha = [st.reference_alpha(i).clone() for i in range(3)]
+    n = split_step(st, 1)
+    assert n > 0 and st.d.numel() == len(g) + n == st.splits.n_total
+    for i in range(3):       # children inherit d: nothing moves; every pixel keeps its weight
+        assert float((st.change_map(i) - before[i]).abs().max()) <= 1e-6
+        assert float((st.reference_alpha(i) - alpha[i]).abs().max()) <= 1e-6
+        assert float((st.render(i, torch.ones(st.d.numel())) - alpha[i].reshape(-1)).abs().max()) <= 1e-5
+    split_step(st, 0)                                    # a second batch: children split again
+    d = torch.from_numpy(np.random.default_rng(1).normal(0, 0.8, st.d.numel()).astype(np.float32))
+    for i in range(3):
+        v = st.views[i]
+        W, _ = v.matrices()
+        D, _ = st.split_matrices(i)
+        dense = torch.cat([W.to_dense(), torch.zeros(v.n_pixels, st.d.numel() - len(g))], 1) + D.to_dense()
+        assert float(dense.min()) >= -1e-6                # shares, not signed corrections, in effect
+        children = dense[:, len(g):]
+        assert float(children.sum()) > 1.0                # the children carry weight in every view
+        ls, gs = fusion.loss_and_grad_sparse(v, d, st.config, st.split_matrices(i))
+        dd = d.clone().requires_grad_(True)
+        loss = ssf_loss(v.cue, dense @ change_values(dd, st.config))
+        loss.backward()
+        assert ls == pytest.approx(float(loss.detach()), abs=1e-6)
+        assert float((gs - dd.grad).abs().max()) <= 1e-6 and float(dd.grad.abs().max()) > 1e-4
+    with pytest.raises(ValueError, match="autograd"):
+        fusion.loss_and_grad_autograd(st, st.views[0], st.d)
+    st2 = pickle.loads(pickle.dumps(st))                 # the log pickles, the tables are rebuilt
+    assert all(np.array_equal(a, b) for a, b in zip(st.masks().values(), st2.masks().values()))
+    st.reset()
+    assert st.splits is None and st.d.numel() == len(g)
+
+
+def test_online_densification_sharpens_a_change_that_large_gaussians_straddle(wall_state):
+    _, cams, cues = wall_state
+    g = _coarse_wall()
+    views = _state(g, cams, cues).views
+    iou, splits = {}, {}
+    for frac in (0.0, 0.2):
+        st = ChangeState.create(g, FusionConfig(min_weight=0.0, split_min_fraction=frac))
+        for _ in range(3):
+            for v in views:
+                st.views.append(v)
+                fusion.fuse_frame(st, 16)
+        ious = []
+        for i in range(len(st.views)):
+            m, gt = st.mask(i), cues[i % 3][1]
+            ious.append((m & gt).sum() / max(1, (m | gt).sum()))
+        iou[frac], splits[frac] = float(np.mean(ious)), st.d.numel() - len(g)
+    assert splits[0.0] == 0 and splits[0.2] > 0
+    assert iou[0.2] >= iou[0.0] + 0.1, iou
+
+
 def test_fused_cue_mask_rule_averages_the_change_map_with_the_frame_cue(wall_state):
     g, cams, cues = wall_state
     st = _state(g, cams, cues, min_weight=1e-3)
@@ -672,6 +742,18 @@ def test_spilled_views_give_the_same_masks_as_in_ram(wall_state, tmp_path):
     r_ram, r_spill = ram.refine(40), spill.refine(40)
     assert all(np.array_equal(r_ram[n], r_spill[n]) for n in r_ram)
     assert cache.n_hot <= 2
+
+
+def test_split_gaussians_of_a_spilled_round_give_the_masks_in_ram(wall_state, tmp_path):
+    _, cams, _ = wall_state
+    g = _coarse_wall()
+    frames, poses = _long_round(g, cams)
+    ram, online_ram = _run(g, frames, poses, 0, tmp_path, split_min_fraction=0.1, split_min_pixels=2.0)
+    spill, online_spill = _run(g, frames, poses, 2, tmp_path, split_min_fraction=0.1, split_min_pixels=2.0)
+    assert ram.state.splits is not None and ram.state.splits.n_split > 0
+    assert spill.state.cache.stats["loads"] > 0
+    assert all(np.array_equal(online_ram[n], online_spill[n]) for n in online_ram)
+    assert torch.equal(ram.state.d, spill.state.d)
 
 
 def test_long_round_draws_from_a_reservoir_that_stays_in_ram(wall_state, tmp_path, monkeypatch):

@@ -116,6 +116,19 @@ class FusionConfig(BaseModel):
                               "83 % of the entries at 1e-3 (0.7 % of the weight), so the fusion steps, the "
                               "render's export and a view's bytes shrink by a sixth at the same F1 (dev and real "
                               "suites, README)")
+    split_min_fraction: float = Field(0.0, ge=0.0, le=0.5, description="online densification in weight space "
+                                      "(`change.densify`): once per frame a change Gaussian is split in two when at "
+                                      "least this share of its weight mass in the current frame lies on pixels "
+                                      "L_SSF pushes up and as much on pixels it pushes down (0: off; METHOD.md §4 "
+                                      "freezes the geometry, the paper preset keeps it off)")
+    split_min_pixels: float = Field(8.0, ge=0.0, description="densification: a Gaussian's weight mass in the "
+                                    "frame (pixels' worth) below which it is not split")
+    split_step: int = Field(4, ge=0, description="densification: after this many of a frame's n_iter steps "
+                            "(the official code splits at the 5th of 16)")
+    split_max_per_frame: int = Field(256, ge=0, description="densification: at most this many splits per frame, "
+                                     "the most conflicted Gaussians first")
+    split_max_slots: int = Field(0, ge=0, description="densification: at most this many children in a round "
+                                 "(0: no limit)")
     seed: int = 0
     hot_views: int = Field(32, ge=0, description="views whose cue and sparse weights stay in RAM (least recently "
                            "used out first); the others are spilled to a scratch folder and read back when drawn, "

@@ -26,6 +26,7 @@ from tqdm.auto import tqdm
 from ..camera import Camera
 from ..render import blend_weights, rasterize
 from .config import FusionConfig
+from .densify import effective_render, effective_transpose, split_step
 from .representation import ChangeState, ChangeView, change_values, ssf_loss
 
 log = logging.getLogger(__name__)
@@ -39,12 +40,13 @@ def make_view(state: ChangeState, name: str, camera: Camera, cue: torch.Tensor,
     return ChangeView.from_weights(name, camera, cue, bw)
 
 
-def loss_and_grad_sparse(view: ChangeView, d: torch.Tensor, config: FusionConfig) -> tuple[float, torch.Tensor]:
-    """L_SSF at `view` and ∂L/∂d by sparse products (explicit gradient)."""
-    W, WT = view.matrices()
+def loss_and_grad_sparse(view: ChangeView, d: torch.Tensor, config: FusionConfig, extra=None
+                         ) -> tuple[float, torch.Tensor]:
+    """L_SSF at `view` and ∂L/∂d by sparse products (explicit gradient); `extra`: the view's
+    (D, Dᵀ) of split Gaussians (`ChangeState.split_matrices`)."""
     x = config.value_offset + config.value_scale * d
     c = x.clamp_min(0.0)
-    m = torch.mv(W, c)
+    m = effective_render(view, c, extra)
     M = torch.sigmoid(m.clamp(0.0, 1.0))
     C = view.cue
     P = m.numel()
@@ -56,7 +58,7 @@ def loss_and_grad_sparse(view: ChangeView, d: torch.Tensor, config: FusionConfig
         g_M = g_M + 2.0 * mean_m / (1.0 + mean_m * mean_m)
     inside = (m >= 0.0) & (m <= 1.0)
     g_m = g_M * (M * (1.0 - M)) * inside / P
-    g_c = torch.mv(WT, g_m)
+    g_c = effective_transpose(view, g_m, d.numel(), extra)
     g_d = g_c * config.value_scale * (x >= 0.0)
     return float(loss), g_d
 
@@ -65,6 +67,9 @@ def loss_and_grad_autograd(state: ChangeState, view: ChangeView, d: torch.Tensor
                            ) -> tuple[float, torch.Tensor]:
     """L_SSF at `view` and ∂L/∂d by autograd through the rasteriser (the reference path)."""
     cfg = state.config
+    if state.splits is not None and state.splits.batches:
+        raise ValueError("the autograd fusion path renders R_ref's geometry: it has no split Gaussians "
+                         "(fusion.split_min_fraction must be 0 with fusion.path 'autograd')")
     dd = d.detach().clone().requires_grad_(True)
     c = change_values(dd, cfg)
     out = rasterize(state.geometry, view.camera, backend=backend, override_color=c[:, None])
@@ -92,7 +97,7 @@ def fusion_step(state: ChangeState, i: int, path: str | None = None, backend: st
     path = path or state.config.path
     view = state.views[i]
     if path == "sparse":
-        loss, g = loss_and_grad_sparse(view, state.d, state.config)
+        loss, g = loss_and_grad_sparse(view, state.d, state.config, state.split_matrices(i))
     elif path == "autograd":
         loss, g = loss_and_grad_autograd(state, view, state.d, backend)
     else:
@@ -129,7 +134,13 @@ def fuse_frame(state: ChangeState, n_iter: int | None = None, path: str | None =
     cache = state.cache
     if cache is not None and cache.folder is not None:
         cache.prefetch([state.views[i] for i in idx])
-    losses = [fusion_step(state, i, path, backend) for i in idx]
+    cfg = state.config
+    split_at = cfg.split_step if cfg.split_min_fraction > 0 and cfg.split_step < n else -1
+    losses = []
+    for s, i in enumerate(idx):
+        if s == split_at:
+            split_step(state, k)
+        losses.append(fusion_step(state, i, path, backend))
     if prefetch and cache is not None and cache.folder is not None:
         ahead = _peek_online_draws(state, k + 1, n)
         cache.prefetch([state.views[i] for i in ahead if i <= k])

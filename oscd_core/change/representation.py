@@ -22,6 +22,7 @@ from ..camera import Camera
 from ..gaussians import Gaussians
 from ..render import BlendWeights
 from .config import FusionConfig
+from .densify import Splits, effective_render
 from .spill import ARRAYS, ViewCache
 
 
@@ -177,6 +178,7 @@ class ChangeState:
     rng: np.random.Generator = field(default_factory=lambda: np.random.default_rng(0))
     cache: ViewCache | None = None    # the hot views in RAM, the others spilled (`spill`)
     reservoir: list[int] = field(default_factory=list)   # the views online draws come from (`reservoir_views`)
+    splits: Splits | None = None      # online densification's log (`densify`); d has one value per slot
 
     @classmethod
     def create(cls, gaussians: Gaussians, config: FusionConfig | None = None) -> "ChangeState":
@@ -223,10 +225,26 @@ class ChangeState:
     def values(self) -> torch.Tensor:
         return change_values(self.d, self.config)
 
+    def ensure_splits(self) -> Splits:
+        """The round's split log (created at the first split)."""
+        if self.splits is None:
+            self.splits = Splits(self.geometry, self.config.hot_views)
+        return self.splits
+
+    def split_matrices(self, i: int):
+        """(D_view, D_viewᵀ) of view i when Gaussians were split, else None (`densify`)."""
+        if self.splits is None or not self.splits.batches:
+            return None
+        return self.splits.matrices(i, self.views[i], self.d.numel())
+
+    def render(self, i: int, values: torch.Tensor) -> torch.Tensor:
+        """W_view · values at view i (H·W, unclamped), split Gaussians included."""
+        return effective_render(self.views[i], values, self.split_matrices(i))
+
     def change_map(self, i: int) -> torch.Tensor:
         """m at view i (H×W, clamped to [0, 1])."""
         v = self.views[i]
-        return v.render(self.values()).clamp(0, 1).reshape(v.height, v.width)
+        return self.render(i, self.values()).clamp(0, 1).reshape(v.height, v.width)
 
     def mask(self, i: int, rule: str | None = None) -> np.ndarray:
         """Binary change mask at view i (H×W bool): m > threshold (`mask_rule` 'fused'), or
@@ -260,10 +278,13 @@ class ChangeState:
 
         return ChangeState(self.geometry, self.config.model_copy(), self.d.clone(), self.exp_avg.clone(),
                            self.exp_avg_sq.clone(), self.step, list(self.views), copy.deepcopy(self.rng), self.cache,
-                           list(self.reservoir))
+                           list(self.reservoir), None if self.splits is None else self.splits.copy())
 
     def reset(self) -> None:
-        """Forget the optimisation (d and Adam moments to zero); keep the views."""
+        """Forget the optimisation (d and Adam moments to zero, splits undone); keep the views."""
+        n = len(self.geometry)
+        self.splits = None
+        self.d, self.exp_avg, self.exp_avg_sq = self.d[:n].clone(), self.exp_avg[:n].clone(), self.exp_avg_sq[:n].clone()
         for t in (self.d, self.exp_avg, self.exp_avg_sq):
             t.zero_()
         self.step = 0
