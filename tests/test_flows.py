@@ -238,6 +238,15 @@ def test_update_stage_commits_the_splat_round_2_reads_it_and_stops_reflagging_ro
     high = site.view().info().attrs["next_gaussian_id"]
     assert high > int(ref1.ids.max()) and high >= int(ref0.ids.max()) + 1 + upd["added"]
 
+    # the pixels round 2 sees rendered mostly by what round 1's update added: some, not all
+    # (about 0.7 here: 14k new Gaussians beside the survey's 3k)
+    from oscd_core.eval.campaign import added_regions
+
+    added = added_regions(ch.tiny_site(), 2, ref1, ref0.ids)
+    share = np.mean([m.mean() for m in added.values()])
+    assert 0.05 < share < 0.95, share
+    assert not any(m.any() for m in added_regions(ch.tiny_site(), 2, ref0, ref0.ids).values())
+
     rate, out = _round2_stale_rate(root, update=True)
     assert out["update"]["added"] >= 0
     s2 = site.round_summary(2)
@@ -305,6 +314,25 @@ def test_failed_update_rerun_skips_detection(tmp_path, monkeypatch):
         states.setdefault(t.name.rsplit("-", 1)[0], []).append(t.state_name)
     assert sorted(states["detect-online"]) == ["Cached", "Completed"]
     assert sorted(states["update-scene"]) == ["Completed", "Failed"]
+
+
+def test_round_errors_pool_the_frames_and_split_the_false_positives():
+    from oscd_core.eval.campaign import round_errors
+
+    gt = {"a": np.zeros((4, 4), bool), "b": np.zeros((4, 4), bool)}
+    gt["a"][:2, :2] = True                                        # 4 changed pixels
+    masks = {"a": np.zeros((4, 4), bool), "b": np.zeros((2, 2), bool)}
+    masks["a"][:2, :1] = True                                     # 2 TP, 2 FN
+    masks["a"][3, :] = True                                       # 4 FP
+    masks["b"][0, 0] = True                                       # at half size: 4 FP after resizing
+    stale = {"a": np.zeros((4, 4), bool)}
+    stale["a"][3, :2] = True                                      # 2 of the FP
+    added = {"b": np.ones((4, 4), bool)}
+    e = round_errors(masks, gt, stale, added)
+    assert e["precision"] == pytest.approx(2 / 10) and e["recall"] == pytest.approx(2 / 4)
+    assert e["fp_rate"] == pytest.approx(8 / 32) and e["fp_stale"] == pytest.approx(2 / 32)
+    assert e["fp_added"] == pytest.approx(4 / 32) and e["added_area"] == pytest.approx(16 / 32)
+    assert round_errors(masks, gt)["fp_stale"] is None
 
 
 def test_stale_rate_by_kind_splits_the_earlier_rounds_changes():

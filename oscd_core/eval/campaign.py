@@ -1,5 +1,8 @@
 """Multi-round campaign scores on a synthetic site (issue 11, "Multi-round campaigns").
 
+`round_errors` says where a round's flagged pixels go (precision, recall, false positives on
+earlier changes and on what earlier updates added: `added_regions`).
+
 A round's GT masks mark only that round's changes (against the site as round k-1 left
 it). A round whose reference was never updated also flags the changes of earlier
 rounds again: the *stale-change rate* of round k is the share of its frames' pixels that
@@ -98,3 +101,66 @@ def stale_change_rate_by_kind(masks: Mapping[str, np.ndarray], site: str | Path,
     """`stale_change_rate` of round k per kind of the earlier rounds' changes (the kinds'
     regions overlap where their objects do)."""
     return {kind: stale_change_rate(masks, regions) for kind, regions in stale_regions_by_kind(site, k).items()}
+
+
+def added_regions(site: str | Path, k: int, splat, survey_ids) -> dict[str, np.ndarray]:
+    """Per frame of round k (by stem): the pixels that `splat` (the site as round k-1 left it)
+    renders (alpha > 0.5) with more than half of its weight from Gaussians an update added
+    (ids not among `survey_ids`), at the frame's GT camera and GT mask size."""
+    import torch
+
+    from ..render import rasterize
+
+    site = Path(site)
+    rnd = next(r for r in load_manifest(site)["rounds"] if r["round"] == k)
+    model = read_colmap_model(site / rnd["inference_dir"] / "sparse_gt")
+    gt = load_gt_masks(site / rnd["gt_mask_dir"])
+    added = torch.from_numpy(~np.isin(splat.ids.numpy(), np.asarray(survey_ids))).float()[:, None]
+    out = {}
+    with torch.no_grad():
+        for name, cam in model.cameras.items():
+            stem = Path(name).stem
+            g = gt.get(stem)
+            if g is not None and g.shape != (cam.height, cam.width):
+                cam = cam.resized(g.shape[1], g.shape[0])
+            r = rasterize(splat, cam, override_color=added, backend="numba")
+            alpha = r.alpha.reshape(cam.height, cam.width)
+            share = r.color[..., 0].reshape(cam.height, cam.width) / alpha.clamp_min(1e-6)
+            out[stem] = ((alpha > 0.5) & (share > 0.5)).numpy()
+    return out
+
+
+def _fit(mask: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray:
+    """A bool mask at `shape` (nearest-neighbour resize; None: all False)."""
+    if mask is None:
+        return np.zeros(shape, bool)
+    m = np.asarray(mask, bool)
+    if m.shape != shape:
+        m = cv2.resize(m.astype(np.uint8), (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST) > 0
+    return m
+
+
+def round_errors(masks: Mapping[str, np.ndarray], gt: Mapping[str, np.ndarray],
+                 stale: Mapping[str, np.ndarray] | None = None,
+                 added: Mapping[str, np.ndarray] | None = None) -> dict[str, float | None]:
+    """Where a round's flagged pixels go, pooled over its frames (at the GT masks' size):
+    precision, recall, false positives as a share of all pixels, and the shares of all pixels
+    that are false positives inside the `stale` regions and on pixels the `added` maps mark
+    (rendered mostly by Gaussians an earlier update added), with the share those maps cover."""
+    tp = fp = fn = n = fp_stale = fp_added = area_added = 0
+    for name, g in gt.items():
+        g = np.asarray(g, bool)
+        m = _fit(masks.get(name), g.shape)
+        f = m & ~g
+        tp, fp, fn, n = tp + int((m & g).sum()), fp + int(f.sum()), fn + int((~m & g).sum()), n + g.size
+        if stale is not None:
+            fp_stale += int((f & _fit(stale.get(name), g.shape)).sum())
+        if added is not None:
+            a = _fit(added.get(name), g.shape)
+            fp_added += int((f & a).sum())
+            area_added += int(a.sum())
+    share = lambda x: x / n if n else 0.0  # noqa: E731
+    return {"precision": tp / (tp + fp) if tp + fp else None, "recall": tp / (tp + fn) if tp + fn else None,
+            "fp_rate": share(fp), "fp_stale": share(fp_stale) if stale is not None else None,
+            "fp_added": share(fp_added) if added is not None else None,
+            "added_area": share(area_added) if added is not None else None}
