@@ -241,6 +241,27 @@ def test_fused_cue_mask_rule_averages_the_change_map_with_the_frame_cue(wall_sta
         st.mask(0, "vote")
 
 
+def test_the_fused_map_is_trusted_as_far_as_views_have_seen_its_gaussians(wall_state):
+    g, cams, cues = wall_state
+    moderate = [(torch.where(c > 1.0, torch.tensor(1.2), c), inside) for c, inside in cues]   # C = 1.2 in the square
+    st = _state(g, cams, moderate, min_weight=1e-3, mask_rule="fused_cue", cue_weight=0.75)
+    st.d.fill_(-10.0)                                            # c = 0: the fused map says "unchanged" everywhere
+    seen = st.view_support().clone()
+    assert seen.max() == len(cams) and (seen == 0).any()        # the back layer is hidden from every view
+    trusted = np.stack([st.mask(i) for i in range(3)])           # 0.75·C/2 = 0.45 < 0.5: the map wins
+    st.config.support_views = 1                                  # every visible Gaussian is seen by ≥ 1 view
+    assert np.array_equal(np.stack([st.mask(i) for i in range(3)]), trusted) and not trusted.any()
+    st.config.support_views = 1000                               # no view count suffices: the frame's cue decides
+    own = np.stack([st.mask(i) for i in range(3)])
+    square = np.stack([inside for _, inside in cues])
+    assert own[square].mean() > 0.9 and not own[~square].any()
+    fork = st.fork()                                            # the counts travel with the state
+    assert torch.equal(fork.view_support(), seen)
+    st.views.append(st.views[0])                                 # a view appended later is counted once
+    once = (torch.mv(st.views[0].matrices()[1], torch.ones(W * H)) >= 1.0).float()
+    assert torch.equal(st.view_support(), seen + once)
+
+
 def test_pixels_the_survey_never_saw_are_not_flagged(wall_state):
     """Where R_ref has no surface (alpha below min_reference_alpha) a high cue is not a change:
     the wall's right part is cut away, the cue is high there and on the changed square."""

@@ -85,6 +85,14 @@ class FusionConfig(BaseModel):
         "fused map the multi-view consistency")
     cue_weight: float = Field(0.5, ge=0.0, le=1.0, description="'fused_cue': weight of the frame's own cue C/2 "
                               "(0: the fused map alone; 1: the pairwise cue alone)")
+    support_views: int = Field(0, ge=0, description="'fused_cue': the fused map is trusted in proportion to how "
+                               "many views have seen the Gaussians behind a pixel: with s = the pixel's share of "
+                               "weight from Gaussians seen (≥ 1 px of weight) by at least this many views (a "
+                               "Gaussian seen by fewer counts views/this), the frame's cue weight is "
+                               "1 − (1 − cue_weight)·s, so a pixel few views constrain is judged by its own cue (0: "
+                               "off, every preset). With 4: real sites (4-frame rounds) +0.011 online F1, dev "
+                               "−0.002, refined unchanged, but the tests' 6-frame distractor round 2.2 → 2.5 % "
+                               "flagged (README)")
     min_reference_alpha: float = Field(0.0, ge=0.0, le=1.0, description="pixels where R_ref's accumulated "
                                        "opacity (the row sum of W_view) is below this are outside what the survey "
                                        "saw: a trained 3DGS covers every surveyed pixel, so the frame's content "

@@ -179,6 +179,8 @@ class ChangeState:
     cache: ViewCache | None = None    # the hot views in RAM, the others spilled (`spill`)
     reservoir: list[int] = field(default_factory=list)   # the views online draws come from (`reservoir_views`)
     splits: Splits | None = None      # online densification's log (`densify`); d has one value per slot
+    support: torch.Tensor | None = None   # per Gaussian: views that see it (`view_support`, `support_views`)
+    support_upto: int = 0                 # ... counted over views[:support_upto]
 
     @classmethod
     def create(cls, gaussians: Gaussians, config: FusionConfig | None = None) -> "ChangeState":
@@ -246,21 +248,41 @@ class ChangeState:
         v = self.views[i]
         return self.render(i, self.values()).clamp(0, 1).reshape(v.height, v.width)
 
+    def view_support(self) -> torch.Tensor:
+        """Per reference Gaussian, how many of the views so far see it with at least one pixel's
+        worth of blending weight (counted once per view, as views are appended)."""
+        n = len(self.geometry)
+        if self.support is None or self.support_upto > len(self.views):
+            self.support, self.support_upto = torch.zeros(n), 0
+        for v in self.views[self.support_upto:]:
+            _, WT = v.matrices()
+            self.support += (torch.mv(WT, torch.ones(v.n_pixels)) >= 1.0).float()
+        self.support_upto = len(self.views)
+        return self.support
+
     def mask(self, i: int, rule: str | None = None) -> np.ndarray:
         """Binary change mask at view i (H×W bool): m > threshold (`mask_rule` 'fused'), or
-        (1 − w)·m + w·C/2 > threshold with the view's own cue C and w = `cue_weight` ('fused_cue');
+        (1 − w)·m + w·C/2 > threshold with the view's own cue C and w = `cue_weight` ('fused_cue'),
+        raised towards 1 where few views have seen the pixel's Gaussians (`support_views`);
         never at pixels where R_ref's opacity is below `min_reference_alpha` (unobserved)."""
         rule = rule or self.config.mask_rule
         v = self.views[i]
         m = self.change_map(i)
+        alpha = self.reference_alpha(i) if self.config.support_views > 0 or self.config.min_reference_alpha > 0 \
+            else None
         if rule == "fused_cue":
             w = self.config.cue_weight
+            k = self.config.support_views
+            if k > 0:
+                trust = torch.clamp(self.view_support() / k, max=1.0)
+                s = (v.render(trust).reshape(v.height, v.width) / alpha.clamp_min(1e-6)).clamp(0.0, 1.0)
+                w = 1.0 - (1.0 - w) * s
             m = (1.0 - w) * m + w * 0.5 * v.cue.reshape(v.height, v.width)
         elif rule != "fused":
             raise ValueError(f"unknown mask rule {rule!r}; choose 'fused' or 'fused_cue'")
         mask = m > self.config.mask_threshold
         if self.config.min_reference_alpha > 0:
-            mask &= self.reference_alpha(i) >= self.config.min_reference_alpha
+            mask &= alpha >= self.config.min_reference_alpha
         return mask.numpy()
 
     def reference_alpha(self, i: int) -> torch.Tensor:
@@ -278,7 +300,8 @@ class ChangeState:
 
         return ChangeState(self.geometry, self.config.model_copy(), self.d.clone(), self.exp_avg.clone(),
                            self.exp_avg_sq.clone(), self.step, list(self.views), copy.deepcopy(self.rng), self.cache,
-                           list(self.reservoir), None if self.splits is None else self.splits.copy())
+                           list(self.reservoir), None if self.splits is None else self.splits.copy(),
+                           None if self.support is None else self.support.clone(), self.support_upto)
 
     def reset(self) -> None:
         """Forget the optimisation (d and Adam moments to zero, splits undone); keep the views."""
