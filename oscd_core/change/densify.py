@@ -181,8 +181,8 @@ class Splits:
         # triples of the split slots: the + child takes ρ of the share, the slot keeps 1 − ρ
         where = torch.full((self.n_total,), -1, dtype=torch.int64)
         where[slots] = torch.arange(slots.numel())
-        j = where[t.t_slot] if t.t_slot.numel() else t.t_slot
-        sel = torch.nonzero(j >= 0).squeeze(1) if j.numel() else j
+        j = where[t.t_slot]
+        sel = torch.nonzero(j >= 0).squeeze(1)
         if sel.numel():
             jj = j[sel].numpy()
             uv, u = _project_axes(view.camera, batch["center"], batch["axis"])
@@ -195,14 +195,13 @@ class Splits:
             rho = np.where(n2 >= MIN_AXIS_PX ** 2, 1.0 / (1.0 + np.exp(-SLOPE * np.clip(tt, -50, 50))), 0.5)
             rho = torch.from_numpy(rho.astype(np.float32))
             share = t.t_share[sel]
-            t.t_share = t.t_share.clone()
             t.t_share[sel] = share * (1.0 - rho)
             t.t_entry = torch.cat([t.t_entry, t.t_entry[sel]])
             t.t_slot = torch.cat([t.t_slot, torch.from_numpy(batch["child"])[j[sel]]])
             t.t_share = torch.cat([t.t_share, share * rho])
         return t
 
-    def matrices(self, i: int, view, n_total: int | None = None) -> tuple[torch.Tensor, torch.Tensor] | None:
+    def matrices(self, i: int, view) -> tuple[torch.Tensor, torch.Tensor] | None:
         """(D_view, D_viewᵀ) as sparse CSR (P × n_total, n_total × P), or None when the log is
         empty: W_view (padded to n_total columns) + D_view is the view's effective matrix."""
         if not self.batches:
@@ -211,7 +210,7 @@ class Splits:
         if t.D is None:
             import warnings
 
-            n = self.n_total if n_total is None else n_total
+            n = self.n_total
             # one entry per triple: the origin keeps its index as a leaf, so its triple carries
             # w·(share − 1) (W_view already holds w there) and the other leaves w·share
             rows = t.pix[t.t_entry]
@@ -234,24 +233,14 @@ def effective_render(view, values: torch.Tensor, extra) -> torch.Tensor:
 
 
 def effective_transpose(view, pixel_values: torch.Tensor, n_total: int, extra) -> torch.Tensor:
-    """W_effᵀ · pixel_values (n_total)."""
+    """W_effᵀ · pixel_values: a vector (H·W → n_total) or a dense H·W × k matrix (→ n_total × k)."""
     _, WT = view.matrices()
-    g = torch.mv(WT, pixel_values)
-    if n_total > g.numel():
-        g = torch.cat([g, torch.zeros(n_total - g.numel(), dtype=g.dtype)])
-    if extra is not None:
-        g = g + torch.mv(extra[1], pixel_values)
-    return g
-
-
-def effective_transpose_mm(view, pixel_values: torch.Tensor, n_total: int, extra) -> torch.Tensor:
-    """W_effᵀ · X for a P×k dense X (n_total × k)."""
-    _, WT = view.matrices()
-    g = torch.sparse.mm(WT, pixel_values)
+    prod = torch.mv if pixel_values.dim() == 1 else torch.sparse.mm
+    g = prod(WT, pixel_values)
     if n_total > g.shape[0]:
-        g = torch.cat([g, torch.zeros(n_total - g.shape[0], g.shape[1], dtype=g.dtype)])
+        g = torch.cat([g, g.new_zeros((n_total - g.shape[0],) + tuple(g.shape[1:]))])
     if extra is not None:
-        g = g + torch.sparse.mm(extra[1], pixel_values)
+        g = g + prod(extra[1], pixel_values)
     return g
 
 
@@ -271,7 +260,7 @@ def split_candidates(state, i: int) -> tuple[torch.Tensor, torch.Tensor]:
     xs = (idx % v.width).float() + 0.5
     ys = (idx // v.width).float() + 0.5
     X = torch.stack([torch.ones(P), up, up * xs, up * ys, xs, ys], 1)
-    S = effective_transpose_mm(v, X, n, extra)
+    S = effective_transpose(v, X, n, extra)
     mass, up_m = S[:, 0], S[:, 1]
     down_m = mass - up_m
     f = cfg.split_min_fraction

@@ -237,7 +237,7 @@ class ChangeState:
         """(D_view, D_viewᵀ) of view i when Gaussians were split, else None (`densify`)."""
         if self.splits is None or not self.splits.batches:
             return None
-        return self.splits.matrices(i, self.views[i], self.d.numel())
+        return self.splits.matrices(i, self.views[i])
 
     def render(self, i: int, values: torch.Tensor) -> torch.Tensor:
         """W_view · values at view i (H·W, unclamped), split Gaussians included."""
