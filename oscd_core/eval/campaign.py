@@ -25,6 +25,16 @@ from ..io import load_gt_masks, read_colmap_model
 from ..synthetic.generate import load_manifest
 
 
+def _fit(mask: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray:
+    """A bool mask at `shape` (nearest-neighbour resize; None: all False)."""
+    if mask is None:
+        return np.zeros(shape, bool)
+    m = np.asarray(mask, bool)
+    if m.shape != shape:
+        m = cv2.resize(m.astype(np.uint8), (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST) > 0
+    return m
+
+
 def _box_corners(box: Mapping) -> np.ndarray:
     lo, hi = np.asarray(box["min"], float), np.asarray(box["max"], float)
     return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
@@ -66,8 +76,8 @@ def stale_regions_by_kind(site: str | Path, k: int, kinds: list[str | None] | No
     for name, cam in model.cameras.items():
         stem = Path(name).stem
         g = gt.get(stem)
-        if g is not None and g.shape != (cam.height, cam.width):
-            g = cv2.resize(g.astype(np.uint8), (cam.width, cam.height), interpolation=cv2.INTER_NEAREST) > 0
+        if g is not None:
+            g = _fit(g, (cam.height, cam.width))
         for kind in kinds:
             m = np.zeros((cam.height, cam.width), bool)
             for c in earlier:
@@ -86,14 +96,7 @@ def stale_change_rate(masks: Mapping[str, np.ndarray], stale: Mapping[str, np.nd
     flagged = total = 0
     for name, region in stale.items():
         total += region.size
-        m = masks.get(name)
-        if m is None:
-            continue
-        m = np.asarray(m, bool)
-        if m.shape != region.shape:
-            m = cv2.resize(m.astype(np.uint8), (region.shape[1], region.shape[0]),
-                           interpolation=cv2.INTER_NEAREST) > 0
-        flagged += int((m & region).sum())
+        flagged += int((_fit(masks.get(name), region.shape) & region).sum())
     return flagged / total if total else 0.0
 
 
@@ -128,16 +131,6 @@ def added_regions(site: str | Path, k: int, splat, survey_ids) -> dict[str, np.n
             share = r.color[..., 0].reshape(cam.height, cam.width) / alpha.clamp_min(1e-6)
             out[stem] = ((alpha > 0.5) & (share > 0.5)).numpy()
     return out
-
-
-def _fit(mask: np.ndarray | None, shape: tuple[int, int]) -> np.ndarray:
-    """A bool mask at `shape` (nearest-neighbour resize; None: all False)."""
-    if mask is None:
-        return np.zeros(shape, bool)
-    m = np.asarray(mask, bool)
-    if m.shape != shape:
-        m = cv2.resize(m.astype(np.uint8), (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST) > 0
-    return m
 
 
 def round_errors(masks: Mapping[str, np.ndarray], gt: Mapping[str, np.ndarray],
