@@ -882,3 +882,27 @@ def test_unwritable_scratch_folder_is_a_clear_error(wall_state, tmp_path):
     blocker.write_text("x")
     with pytest.raises(ScratchError, match="fusion.scratch_dir"):
         _run(g, frames, poses, 1, blocker)
+
+
+def test_masks_read_the_changed_share_of_a_partly_transparent_reference(wall_state):
+    """m = W·c is the change values weighted by the pixel's blending weights, whose sum is
+    R_ref's opacity α: on a survey of low opacity (real captures) m lags behind c, and
+    `alpha_floor` reads m / max(α, floor), the changed share of the pixel's reference mass."""
+    _, cams, cues = wall_state
+    g = _wall()
+    g = g.select(torch.arange(len(g)) < len(g) // 2)                     # the front layer alone
+    g.opacity_logits = torch.full_like(g.opacity_logits, float(np.log(0.22 / 0.78)))
+    masks, alphas = {}, []
+    for floor in (1.0, 0.3):
+        st = _state(g, cams, cues, min_weight=1e-3, alpha_floor=floor)
+        fusion.optimise(st, 60)
+        masks[floor] = [st.mask(i) for i in range(len(cams))]
+        alphas = [st.reference_alpha(i).numpy() for i in range(len(cams))]
+        for i in range(len(cams)):
+            m = st.render(i, st.values()).reshape(H, W) / st.reference_alpha(i).clamp_min(floor)
+            assert np.array_equal(masks[floor][i], (m.clamp(0, 1) > 0.5).numpy())
+    for i, (_, inside) in enumerate(cues):
+        assert 0.3 < np.median(alphas[i][inside]) < 0.6                  # partial opacity on the square
+        assert masks[1.0][i][inside].mean() < 0.5                        # the fused map alone lags
+        assert masks[0.3][i][inside].mean() > 0.9 and masks[0.3][i][~inside].mean() < 0.05
+    assert ChangeConfig.preset("paper").fusion.alpha_floor == 1.0

@@ -93,6 +93,14 @@ class FusionConfig(BaseModel):
                                "off, every preset). With 4: real sites (4-frame rounds) +0.011 online F1, dev "
                                "−0.002, refined unchanged, but the tests' 6-frame distractor round 2.2 → 2.5 % "
                                "flagged (README)")
+    alpha_floor: float = Field(1.0, gt=0.0, le=1.0, description="masks read m / max(α, alpha_floor), α = R_ref's "
+                               "accumulated opacity (the row sum of W_view): the changed share of the pixel's "
+                               "reference mass. m = W·c averages the change values with blending weights that sum "
+                               "to α, so where the survey's opacity is partial (real captures: α ≈ 0.4–0.9 at "
+                               "missed changes of lund_door) m stays below what the fusion says of the Gaussians "
+                               "(1: m as is, every preset). With 0.5: real sites +0.017 online F1, dev +0.001, but "
+                               "change-free rounds flag more (dev s11 1.06 → 1.15 %, the tests' tiny round 2.2 → "
+                               "2.4 %), so it stays off (README)")
     min_reference_alpha: float = Field(0.0, ge=0.0, le=1.0, description="pixels where R_ref's accumulated "
                                        "opacity (the row sum of W_view) is below this are outside what the survey "
                                        "saw: a trained 3DGS covers every surveyed pixel, so the frame's content "

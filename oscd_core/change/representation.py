@@ -263,13 +263,18 @@ class ChangeState:
     def mask(self, i: int, rule: str | None = None) -> np.ndarray:
         """Binary change mask at view i (H×W bool): m > threshold (`mask_rule` 'fused'), or
         (1 − w)·m + w·C/2 > threshold with the view's own cue C and w = `cue_weight` ('fused_cue'),
-        raised towards 1 where few views have seen the pixel's Gaussians (`support_views`);
+        raised towards 1 where few views have seen the pixel's Gaussians (`support_views`); m read
+        as m / max(α, `alpha_floor`), the changed share of R_ref's opacity α there;
         never at pixels where R_ref's opacity is below `min_reference_alpha` (unobserved)."""
         rule = rule or self.config.mask_rule
         v = self.views[i]
-        m = self.change_map(i)
         alpha = self.reference_alpha(i) if self.config.support_views > 0 or self.config.min_reference_alpha > 0 \
-            else None
+            or self.config.alpha_floor < 1.0 else None
+        if self.config.alpha_floor < 1.0:
+            m = (self.render(i, self.values()).reshape(v.height, v.width)
+                 / alpha.clamp_min(self.config.alpha_floor)).clamp(0.0, 1.0)
+        else:
+            m = self.change_map(i)
         if rule == "fused_cue":
             w = self.config.cue_weight
             k = self.config.support_views
