@@ -307,3 +307,56 @@ def test_new_gaussians_over_what_the_round_never_saw_are_found():
     assert not drop[:len(gr)].any()
     none = unsupported_new(both, torch.zeros(len(both), dtype=torch.bool), survey, unseen, 0.5)
     assert not none.any()
+
+
+def test_colours_outside_the_change_can_be_left_to_the_least_squares(scene, updated):
+    """`global_color_unchanged` "none": the global step trains colours of the changed region only,
+    so every Gaussian outside it keeps the colour least squares' result bit for bit (the
+    default's Adam steps move them further: measured here, so the check can fail)."""
+    cfg = CONFIG.model_copy(update={"global_color_unchanged": "none"})
+    fit_only = update_scene(scene["ref"], scene["frames"], scene["masks"],
+                            CONFIG.model_copy(update={"global_iterations": 0}), next_id=50_000, progress=False)
+    left = update_scene(scene["ref"], scene["frames"], scene["masks"], cfg, next_id=50_000, progress=False)
+    base = fit_only.gaussians
+
+    def outside(res):
+        ids, bi, oi = np.intersect1d(base.ids.numpy(), res.gaussians.ids.numpy(), return_indices=True)
+        keep = ~np.isin(ids, res.reshaped_ids) & np.isin(ids, scene["ref"].ids.numpy())   # kept, not moved
+        return base.sh[bi[keep]], res.gaussians.sh[oi[keep]]
+
+    a, b = outside(left)
+    assert len(a) > 200 and torch.equal(a, b)
+    a, b = outside(updated)
+    assert not torch.equal(a, b)
+    assert len(left.adapted_ids) > 100                    # the least squares still followed the dimmer light
+
+
+def test_seen_mode_leaves_faint_gaussians_their_colour():
+    """`global_color_unchanged` 'seen': outside the change, Adam recolours only Gaussians with a
+    blending weight ≥ 1/255 at some pixel; 'visible' also moves the faint ones (a layer under
+    the ground, which the round barely sees and the survey may see well) as far as Adam's
+    normalised steps go."""
+    from oscd_core.camera import scene_extent
+    from oscd_core.update.optimise import changed_region, optimise_merged
+
+    rng = np.random.default_rng(3)
+    top, under = ground(rng), ground(rng, half=1.2)
+    top.log_scales[:, :2] = float(np.log(0.15))               # an opaque cover: under it weights < 1/255
+    under.means[:, 2] -= 0.03
+    g = Gaussians.concat([top, under])
+    g.ids = torch.arange(len(g))
+    cams = ring_cameras(4)
+    with torch.no_grad():
+        targets = [(0.8 * rasterize(g, c, backend="numba").color).clamp(0, 1) for c in cams]
+    seen = changed_region(g, cams, None, 1 / 255)
+    faint = changed_region(g, cams, None, 1e-9) & ~seen
+    assert faint.sum() > 50 and seen.sum() > 500
+    moved = {}
+    for mode in ("visible", "seen"):
+        cfg = UpdateConfig.preset("cpu", global_iterations=30, global_color_unchanged=mode, replay_every=0)
+        out, _, _ = optimise_merged(g, torch.zeros(len(g), dtype=torch.bool), targets, cams, scene_extent(cams), cfg,
+                                    len(g), progress=False)
+        assert torch.equal(out.means, g.means)
+        moved[mode] = (out.sh != g.sh).reshape(len(g), -1).any(1)
+    assert moved["visible"][faint].float().mean() > 0.9
+    assert not moved["seen"][faint].any() and moved["seen"][seen].float().mean() > 0.9

@@ -153,11 +153,15 @@ class Trainer:
     def mask_frozen(self) -> None:
         """Zero the gradients and Adam moments of the frozen rows (call between backward
         and `opt.step()`): with both zero, Adam's update of those rows is exactly 0."""
-        frozen = ~self.active
+        self.zero_rows(~self.active, self.frozen_params)
+
+    @torch.no_grad()
+    def zero_rows(self, frozen: torch.Tensor, names: Sequence[str]) -> None:
+        """Zero the gradients and Adam moments of the rows `frozen` in the parameters `names`."""
         if not frozen.any():
             return
         for group in self.opt.param_groups:
-            if group["name"] not in self.frozen_params:
+            if group["name"] not in names:
                 continue
             param = group["params"][0]
             if param.grad is not None:

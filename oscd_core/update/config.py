@@ -93,6 +93,14 @@ class UpdateConfig(BaseModel):
     freeze_unchanged: bool = Field(True, description="Gaussians outside the changed region keep their geometry "
                                                      "bit for bit (False: the official code trains every Gaussian)")
     adapt_color: bool = Field(True, description="Gaussians outside the change may adapt their colour (SH)")
+    global_color_unchanged: Literal["visible", "seen", "none"] = Field(
+        "seen", description="which Gaussians outside the changed region the global optimisation may recolour "
+        "(Adam, after the colour least squares; the round's gain + bias is baked into the same ones): 'visible' = "
+        "every one a frame renders, however faintly; 'seen' = those with a blending weight ≥ active_min_weight "
+        "at some pixel of some frame (what the fading check calls seen: Adam moves a faint Gaussian's colour as "
+        "far as a well-seen one's, and the survey may see it well where the round does not: on the six dev scenes "
+        "the fading check fell from 0.10–0.93 to 0.00–0.69 dB, held-out PSNR −0.01 to +0.31 dB, README); 'none' = "
+        "only the least squares recolours them (the `paper` preset trains every colour: 'visible')")
     reset_all_opacity: bool = Field(False, description="official code: reset every Gaussian's opacity")
     opacity_reset_at: int = Field(0, description="global step of the one opacity reset (0: none)")
     exposure_model: bool = Field(True, description="a round colour gain + bias (baked into the seen Gaussians at "
@@ -148,6 +156,6 @@ UPDATE_PRESETS: dict[str, dict] = {
     # the official code's rules at the `cpu` schedule (the benchmark's method (c))
     "paper": {"removal_rule": "paper", "erode_px": 0, "kernel_side": 0, "selective_background": "black", "freeze_unchanged": False, "reset_all_opacity": True, "opacity_reset_at": 50,
               "exposure_model": False, "replay_every": 0, "color_fit_iterations": 0, "fill_uncovered": False,
-              "unseen_max_weight": 0.0,
+              "unseen_max_weight": 0.0, "global_color_unchanged": "visible",
               "learn_new_positions": False},
 }

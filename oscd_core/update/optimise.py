@@ -120,7 +120,12 @@ def optimise_merged(merged: Gaussians, active: torch.Tensor, targets: Sequence[t
                         merged.sh_degree, lr_sh_dc=config.lr_color, lr_sh_rest=config.lr_color / 20)
     if not config.freeze_unchanged:
         active = torch.ones(len(merged), dtype=torch.bool)
-    frozen = Trainer.GEOMETRY + (() if config.adapt_color else ("sh_dc", "sh_rest"))
+    mode = config.global_color_unchanged if config.freeze_unchanged else "visible"
+    color_free = config.adapt_color and mode != "none"
+    frozen = Trainer.GEOMETRY + (() if color_free else ("sh_dc", "sh_rest"))
+    color_ids = None                  # 'seen': ids outside the changed region whose colour may move
+    if color_free and mode == "seen":
+        color_ids = merged.ids[changed_region(merged, cameras, None, config.active_min_weight)]
     tr = Trainer(merged, tcfg, extent, active=active, frozen_params=frozen, next_id=next_id)
     expo, lighting, replay_affine = ColorAffine(len(targets)), ColorAffine(1), ColorAffine(1)
     groups = [{"params": list(replay_affine.parameters()), "lr": config.lr_round_lighting}]
@@ -156,6 +161,8 @@ def optimise_merged(merged: Gaussians, active: torch.Tensor, targets: Sequence[t
                                                         config.lambda_dssim)
             rloss.backward()
         tr.mask_frozen()
+        if color_ids is not None:
+            tr.zero_rows(~(tr.active | torch.isin(tr.ids, color_ids)), ("sh_dc", "sh_rest"))
         tr.opt.step()
         opt_extra.step()
         if tcfg.densify_from <= step <= tcfg.densify_until and step % tcfg.densify_every == 0:
@@ -172,6 +179,10 @@ def optimise_merged(merged: Gaussians, active: torch.Tensor, targets: Sequence[t
     g = tr.gaussians().detach()
     if config.exposure_model:
         rows = torch.isin(g.ids, torch.cat(seen)) if seen else torch.zeros(len(g), dtype=torch.bool)
+        if not color_free:
+            rows &= tr.active
+        elif color_ids is not None:
+            rows &= tr.active | torch.isin(g.ids, color_ids)
         g = bake_lighting(g, rows, lighting.gain.detach()[0], lighting.bias.detach()[0])
     log.info("update: global optimisation, %d → %d Gaussians (%d in the changed region) in %d steps",
              len(merged), len(g), int(tr.active.sum()), tcfg.iterations)
