@@ -98,9 +98,10 @@ class UpdateConfig(BaseModel):
         "(Adam, after the colour least squares; the round's gain + bias is baked into the same ones): 'visible' = "
         "every one a frame renders, however faintly; 'seen' = those with a blending weight ≥ active_min_weight "
         "at some pixel of some frame (what the fading check calls seen: Adam moves a faint Gaussian's colour as "
-        "far as a well-seen one's, and the survey may see it well where the round does not: on the six dev scenes "
-        "the fading check fell from 0.10–0.93 to 0.00–0.69 dB, held-out PSNR within the run-to-run spread, README); 'none' = "
-        "only the least squares recolours them (the `paper` preset trains every colour: 'visible')")
+        "far as a well-seen one's, and the survey may see it well where the round does not: on the six dev "
+        "scenes the fading check fell from 0.10–0.93 to 0.00–0.69 dB, held-out PSNR within the run-to-run "
+        "spread, README); 'none' = only the least squares recolours them (the `paper` preset trains every "
+        "colour: 'visible')")
     reset_all_opacity: bool = Field(False, description="official code: reset every Gaussian's opacity")
     opacity_reset_at: int = Field(0, description="global step of the one opacity reset (0: none)")
     exposure_model: bool = Field(True, description="a round colour gain + bias (baked into the seen Gaussians at "
