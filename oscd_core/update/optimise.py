@@ -127,6 +127,13 @@ def optimise_merged(merged: Gaussians, active: torch.Tensor, targets: Sequence[t
     if color_free and mode == "seen":
         color_ids = merged.ids[changed_region(merged, cameras, None, config.active_min_weight)]
     tr = Trainer(merged, tcfg, extent, active=active, frozen_params=frozen, next_id=next_id)
+
+    def colour_fixed_rows() -> torch.Tensor | None:
+        """'seen': rows whose colour stays (outside the changed region and faint); rows change
+        only at densification, so this is recomputed there, not every step."""
+        return None if color_ids is None else ~(tr.active | torch.isin(tr.ids, color_ids))
+
+    fixed_color = colour_fixed_rows()
     expo, lighting, replay_affine = ColorAffine(len(targets)), ColorAffine(1), ColorAffine(1)
     groups = [{"params": list(replay_affine.parameters()), "lr": config.lr_round_lighting}]
     if config.exposure_model:
@@ -161,12 +168,13 @@ def optimise_merged(merged: Gaussians, active: torch.Tensor, targets: Sequence[t
                                                         config.lambda_dssim)
             rloss.backward()
         tr.mask_frozen()
-        if color_ids is not None:
-            tr.zero_rows(~(tr.active | torch.isin(tr.ids, color_ids)), ("sh_dc", "sh_rest"))
+        if fixed_color is not None:
+            tr.zero_rows(fixed_color, ("sh_dc", "sh_rest"))
         tr.opt.step()
         opt_extra.step()
         if tcfg.densify_from <= step <= tcfg.densify_until and step % tcfg.densify_every == 0:
             tr.densify_and_prune(prune_big=False)
+            fixed_color = colour_fixed_rows()
         if config.opacity_reset_at and step == config.opacity_reset_at:
             if config.reset_all_opacity:
                 kept, tr.active = tr.active, torch.ones(len(tr), dtype=torch.bool)
@@ -181,8 +189,8 @@ def optimise_merged(merged: Gaussians, active: torch.Tensor, targets: Sequence[t
         rows = torch.isin(g.ids, torch.cat(seen)) if seen else torch.zeros(len(g), dtype=torch.bool)
         if not color_free:
             rows &= tr.active
-        elif color_ids is not None:
-            rows &= tr.active | torch.isin(g.ids, color_ids)
+        elif fixed_color is not None:
+            rows &= ~fixed_color
         g = bake_lighting(g, rows, lighting.gain.detach()[0], lighting.bias.detach()[0])
     log.info("update: global optimisation, %d → %d Gaussians (%d in the changed region) in %d steps",
              len(merged), len(g), int(tr.active.sum()), tcfg.iterations)
