@@ -834,6 +834,10 @@ def test_refinement_of_a_spilled_round_reads_each_view_once_per_pass(wall_state,
     idx = fusion._block_draws(st, 1000, 4)
     assert len(idx) == 1000 and set(idx) == set(range(10))
     assert max(np.bincount(idx)) < 140 and min(np.bincount(idx)) > 60   # about 100 each
+    # budgets that do not divide evenly into the blocks (the last block once got a negative share)
+    st.views = list(range(998))
+    for steps in (1663, 5, 31):
+        assert len(fusion._block_draws(st, steps, 31)) == steps
 
 
 def test_spilled_state_pickles_by_reference_and_continues(wall_state, tmp_path):

@@ -166,9 +166,10 @@ def _block_draws(state: ChangeState, steps: int, block: int) -> list[int]:
     n = len(state.views)
     order = state.rng.permutation(n)
     blocks = [order[i:i + block] for i in range(0, n, block)]
-    idx, done = [], 0
-    for b, members in enumerate(blocks):
-        take = steps - done if b == len(blocks) - 1 else int(round(steps * len(members) / n))
+    idx, done, seen = [], 0, 0
+    for members in blocks:
+        seen += len(members)
+        take = int(round(steps * seen / n)) - done   # cumulative rounding: never negative, sums to steps
         idx += [int(members[j]) for j in state.rng.integers(0, len(members), take)]
         done += take
     return idx
