@@ -79,6 +79,26 @@ def _state(g, cams, cues, min_weight=0.0, **kw) -> ChangeState:
     return st
 
 
+def test_projected_values_let_a_gaussian_below_zero_be_flagged_again(wall_state):
+    """c = max(0, x): a Gaussian pushed below 0 (x < 0) gets no gradient again, whatever later
+    views say; with `project_values` d is kept where x ≥ 0, so the changed square comes back."""
+    g, cams, cues = wall_state
+    found = {}
+    for project in (False, True):
+        st = _state(g, cams, cues, project_values=project)
+        st.d.fill_(fusion.value_floor(st.config) - 3.0)     # every value well below 0, as after a long push
+        for k in range(450):                     # Adam moves d by about lr per step: c climbs 0 → 1.3
+            fusion.fusion_step(st, k % len(cams))
+        x = st.config.value_offset + st.config.value_scale * st.d
+        assert float(x.min()) >= 0.0 or not project
+        m = st.masks()
+        found[project] = [float((m[f"v{i}"] & inside).sum() / inside.sum()) for i, (_, inside) in enumerate(cues)]
+        false = [float((m[f"v{i}"] & ~inside).sum() / (~inside).sum()) for i, (_, inside) in enumerate(cues)]
+        assert max(false) < 0.05
+    assert max(found[False]) == 0.0            # stuck at 0: nothing is flagged
+    assert min(found[True]) > 0.8
+
+
 def test_sparse_path_matches_autograd_rasteriser(wall_state):
     g, cams, cues = wall_state
     st = _state(g, cams, cues)

@@ -76,6 +76,13 @@ class FusionConfig(BaseModel):
 
     value_offset: float = Field(0.5, description="c = max(0, value_offset + value_scale * d)")
     value_scale: float = Field(0.28209479177387814, description="SH C0 = 0.2821 (official code)")
+    project_values: bool = Field(False, description="after every Adam step d is projected so that offset + "
+                                 "scale·d ≥ 0 (projected Adam on c ≥ 0). Without it (the official code, the "
+                                 "paper preset) a Gaussian whose value fell below 0 gets no gradient again (the "
+                                 "max's), so it can never be flagged again, whatever later views say: on the "
+                                 "1000-frame dev s11 round 90 % of the seen Gaussians ended there, online / "
+                                 "refined F1 0.769 / 0.785 against 0.831 / 0.837 with the projection; 25-frame "
+                                 "rounds and the real sites within ±0.01 (README). The cpu/gpu presets use it")
     mask_threshold: float = Field(0.5, description="binary mask: m > mask_threshold")
     mask_rule: Literal["fused", "fused_cue"] = Field(
         "fused", description="'fused' = the method's m > mask_threshold (the paper); 'fused_cue' = "
@@ -254,7 +261,7 @@ PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "offline_steps": 300
                 "refine_block_views": 0}
 #: this project's masks and refinement (chosen on the dev and real suites together, README)
 OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "refine_steps": None, "refine_steps_per_view": 25,
-              "offline_steps": None, "min_weight": 3e-3, "min_reference_alpha": 0.2}
+              "offline_steps": None, "min_weight": 3e-3, "min_reference_alpha": 0.2, "project_values": True}
 
 CHANGE_PRESETS: dict[str, dict] = {
     # 2-core CPU (the default): frames up to 640 px (the 320x240 dev suite at full size), the

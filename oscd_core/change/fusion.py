@@ -90,6 +90,14 @@ def adam_update(state: ChangeState, grad: torch.Tensor) -> None:
     bc2 = 1 - b2 ** state.step
     denom = (state.exp_avg_sq.sqrt() / math.sqrt(bc2)).add_(cfg.adam_eps)
     state.d.addcdiv_(state.exp_avg, denom, value=-cfg.lr / bc1)
+    if cfg.project_values:
+        state.d.clamp_(min=value_floor(cfg))
+
+
+def value_floor(cfg) -> float:
+    """The d at which c = offset + scale·d is just above 0 (`project_values`): a hair inside,
+    so that the max's gradient mask (x ≥ 0) holds there in float32."""
+    return (1e-6 - cfg.value_offset) / cfg.value_scale
 
 
 def fusion_step(state: ChangeState, i: int, path: str | None = None, backend: str = "torch") -> float:
