@@ -81,8 +81,9 @@ class FusionConfig(BaseModel):
                                  "paper preset) a Gaussian whose value fell below 0 gets no gradient again (the "
                                  "max's), so it can never be flagged again, whatever later views say: on the "
                                  "1000-frame dev s11 round 90 % of the seen Gaussians ended there, online / "
-                                 "refined F1 0.769 / 0.785 against 0.831 / 0.837 with the projection; 25-frame "
-                                 "rounds and the real sites within ±0.01 (README). The cpu/gpu presets use it")
+                                 "refined F1 0.769 / 0.785 against 0.831 / 0.837 with the projection. On s15's 1000-"
+                                 "frame round it loses: 0.831 / 0.832 → 0.809 / 0.798. 25-frame rounds and the real "
+                                 "sites move within ±0.01 (README). The cpu/gpu presets use it")
     mask_threshold: float = Field(0.5, description="binary mask: m > mask_threshold")
     mask_rule: Literal["fused", "fused_cue"] = Field(
         "fused", description="'fused' = the method's m > mask_threshold (the paper); 'fused_cue' = "
