@@ -21,6 +21,7 @@ from oscd_core.change import (ChangeConfig, ChangeState, CueConfig, FusionConfig
                               compute_cues, detect_online, frames_from_folder)
 from oscd_core.change import fusion
 from oscd_core.change.cues import feature_cue, pixel_cue
+from oscd_core.change.representation import value_floor
 from oscd_core.gaussians import Gaussians, rgb_to_sh
 
 
@@ -86,7 +87,7 @@ def test_projected_values_let_a_gaussian_below_zero_be_flagged_again(wall_state)
     found = {}
     for project in (False, True):
         st = _state(g, cams, cues, project_values=project)
-        st.d.fill_(fusion.value_floor(st.config) - 3.0)     # every value well below 0, as after a long push
+        st.d.fill_(value_floor(st.config) - 3.0)     # every value well below 0, as after a long push
         for k in range(450):                     # Adam moves d by about lr per step: c climbs 0 → 1.3
             fusion.fusion_step(st, k % len(cams))
         x = st.config.value_offset + st.config.value_scale * st.d

@@ -27,7 +27,7 @@ from ..camera import Camera
 from ..render import blend_weights, rasterize
 from .config import FusionConfig
 from .densify import effective_render, effective_transpose, split_step
-from .representation import ChangeState, ChangeView, change_values, ssf_loss
+from .representation import ChangeState, ChangeView, change_values, ssf_loss, value_floor
 
 log = logging.getLogger(__name__)
 
@@ -92,12 +92,6 @@ def adam_update(state: ChangeState, grad: torch.Tensor) -> None:
     state.d.addcdiv_(state.exp_avg, denom, value=-cfg.lr / bc1)
     if cfg.project_values:
         state.d.clamp_(min=value_floor(cfg))
-
-
-def value_floor(cfg) -> float:
-    """The d at which c = offset + scale·d is just above 0 (`project_values`): a hair inside,
-    so that the max's gradient mask (x ≥ 0) holds there in float32."""
-    return (1e-6 - cfg.value_offset) / cfg.value_scale
 
 
 def fusion_step(state: ChangeState, i: int, path: str | None = None, backend: str = "torch") -> float:

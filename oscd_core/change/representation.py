@@ -38,6 +38,12 @@ def change_values(d: torch.Tensor, config: FusionConfig) -> torch.Tensor:
     return torch.clamp_min(config.value_offset + config.value_scale * d, 0.0)
 
 
+def value_floor(config: FusionConfig) -> float:
+    """The d at which c = offset + scale·d is just above 0 (`project_values`): a hair inside,
+    so that the max's gradient mask (x ≥ 0) holds there in float32."""
+    return (1e-6 - config.value_offset) / config.value_scale
+
+
 def ssf_loss(cue: torch.Tensor, m: torch.Tensor, regulariser: bool = True) -> torch.Tensor:
     """L_SSF(C, σ(clamp(m, 0, 1))); without `regulariser` only the data term (ablation)."""
     M = torch.sigmoid(m.clamp(0.0, 1.0))
