@@ -283,6 +283,42 @@ def test_the_fused_map_is_trusted_as_far_as_views_have_seen_its_gaussians(wall_s
     assert torch.equal(st.view_support(), seen + once)
 
 
+def test_a_region_no_pixel_of_the_frame_supports_is_not_flagged(wall_state):
+    """After refinement a patch of Gaussians can sit at c = 1 on moderate cues alone (their
+    mean exceeds L_SSF's balance point): with `support_cue` a mask region is kept only where
+    the frame's own cue is strong at some of its pixels."""
+    g, cams, cues = wall_state
+    x, y = g.means[:, 0], g.means[:, 1]
+    patch = (x > 0.45) & (x < 0.85) & (y > -0.4) & (y < -0.05)
+    base = {"min_weight": 1e-3, "mask_rule": "fused_cue", "cue_weight": 0.75}
+    probe = _state(g, cams, cues, **base)
+    probe.d.fill_(-10.0)
+    probe.d[patch] = 10.0                                          # c = 1 on the patch, 0 elsewhere
+    lit = [probe.change_map(i).numpy() > 0.9 for i in range(len(cams))]
+    moderate, half = [], []
+    for (cue, inside), p in zip(cues, lit):
+        assert p.sum() > 30 and not (p & inside).any()
+        c = cue.clone().reshape(H, W)
+        c[torch.from_numpy(p)] = 0.8                               # 0.25·1 + 0.375·0.8 > 0.5: flagged by the map
+        moderate.append((c.reshape(-1), inside))
+        c = c.clone()
+        c[torch.from_numpy(p & (np.arange(W)[None, :] % 4 == 0))] = 1.2   # a quarter of its columns strong
+        half.append((c.reshape(-1), inside))
+    for cue_set, kept in ((moderate, False), (half, True)):
+        on = _state(g, cams, cue_set, **base, support_cue=0.9)
+        off = _state(g, cams, cue_set, **base)
+        for st in (on, off):
+            st.d.copy_(probe.d)
+        for i in range(len(cams)):
+            a, b = on.mask(i), off.mask(i)
+            assert b[lit[i]].mean() > 0.9                          # without the rule the patch is flagged
+            assert a[lit[i]].mean() > 0.9 if kept else not a[lit[i]].any()
+            square = cues[i][1]
+            assert a[square].mean() > 0.9 and np.array_equal(a[square], b[square])   # the real change stays
+    assert ChangeConfig.preset("cpu").fusion.support_cue == 0.9
+    assert ChangeConfig.preset("paper").fusion.support_cue == 0.0
+
+
 def test_pixels_the_survey_never_saw_are_not_flagged(wall_state):
     """Where R_ref has no surface (alpha below min_reference_alpha) a high cue is not a change:
     the wall's right part is cut away, the cue is high there and on the changed square."""

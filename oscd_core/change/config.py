@@ -116,6 +116,16 @@ class FusionConfig(BaseModel):
                                        "(0: off, the paper). The cpu/gpu presets use 0.2: on the dev suite "
                                        "+0.017 mean online F1, the real sites unchanged (0.3 and more cost F1 "
                                        "there), README")
+    support_cue: float = Field(0.0, ge=0.0, le=2.0, description="a connected region of a mask is kept only "
+                               "where at least `support_share` of the frame's pixels inside it have the frame's "
+                               "own cue C above this (0: off, the paper). The fused map may extend a change to "
+                               "weak-cue pixels around the frame's own evidence, but not create a region that no "
+                               "pixel of the frame supports: after refinement a Gaussian whose views' mean cue "
+                               "exceeds L_SSF's balance point (about 0.85) climbs to c = 1 however weak each "
+                               "view's evidence is. The cpu/gpu presets use 0.9 (README)")
+    support_share: float = Field(2.6e-4, ge=0.0, le=1.0, description="see `support_cue`: the supporting "
+                                 "pixels a region needs, as a share of the frame's pixels (2.6e-4: 20 pixels "
+                                 "at 320x240)")
     regulariser: bool = Field(True, description="the log(1 + mean(M)^2) term of L_SSF (False: paper's ablation)")
     n_iter: int = Field(16, description="Adam steps per incoming frame (paper: 16; speed/accuracy knob)")
     current_frame_prob: float = Field(1 / 3, description="probability that a step uses the current frame")
@@ -262,7 +272,8 @@ PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "offline_steps": 300
                 "refine_block_views": 0}
 #: this project's masks and refinement (chosen on the dev and real suites together, README)
 OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "refine_steps": None, "refine_steps_per_view": 25,
-              "offline_steps": None, "min_weight": 3e-3, "min_reference_alpha": 0.2, "project_values": True}
+              "offline_steps": None, "min_weight": 3e-3, "min_reference_alpha": 0.2, "project_values": True,
+              "support_cue": 0.9}
 
 CHANGE_PRESETS: dict[str, dict] = {
     # 2-core CPU (the default): frames up to 640 px (the 320x240 dev suite at full size), the

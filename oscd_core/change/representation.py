@@ -15,6 +15,7 @@ import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 
@@ -42,6 +43,18 @@ def value_floor(config: FusionConfig) -> float:
     """The d at which c = offset + scale·d is just above 0 (`project_values`): a hair inside,
     so that the max's gradient mask (x ≥ 0) holds there in float32."""
     return (1e-6 - config.value_offset) / config.value_scale
+
+
+def supported_regions(mask: np.ndarray, support: np.ndarray, min_pixels: float) -> np.ndarray:
+    """The 8-connected regions of `mask` that hold at least `min_pixels` (and at least one) pixels
+    of `support` (H×W bool each)."""
+    if not mask.any():
+        return mask
+    n, labels = cv2.connectedComponents(mask.astype(np.uint8), connectivity=8)
+    count = np.bincount(labels[mask & support], minlength=n)
+    keep = count >= max(1.0, min_pixels)
+    keep[0] = False
+    return keep[labels]
 
 
 def ssf_loss(cue: torch.Tensor, m: torch.Tensor, regulariser: bool = True) -> torch.Tensor:
@@ -271,7 +284,8 @@ class ChangeState:
         (1 − w)·m + w·C/2 > threshold with the view's own cue C and w = `cue_weight` ('fused_cue'),
         raised towards 1 where few views have seen the pixel's Gaussians (`support_views`); m read
         as m / max(α, `alpha_floor`), the changed share of R_ref's opacity α there;
-        never at pixels where R_ref's opacity is below `min_reference_alpha` (unobserved)."""
+        never at pixels where R_ref's opacity is below `min_reference_alpha` (unobserved); only in
+        regions that enough of the frame's own strongly changed pixels support (`support_cue`)."""
         rule = rule or self.config.mask_rule
         v = self.views[i]
         alpha = self.reference_alpha(i) if self.config.support_views > 0 or self.config.min_reference_alpha > 0 \
@@ -294,7 +308,11 @@ class ChangeState:
         mask = m > self.config.mask_threshold
         if self.config.min_reference_alpha > 0:
             mask &= alpha >= self.config.min_reference_alpha
-        return mask.numpy()
+        mask = mask.numpy()
+        if self.config.support_cue > 0:
+            mask = supported_regions(mask, v.cue.reshape(v.height, v.width).numpy() > self.config.support_cue,
+                                     self.config.support_share * mask.size)
+        return mask
 
     def reference_alpha(self, i: int) -> torch.Tensor:
         """R_ref's accumulated opacity at view i (H×W): the row sums of W_view (the weights
