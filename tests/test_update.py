@@ -216,12 +216,31 @@ def test_benchmark_mean_has_the_documented_shape():
     from oscd_core.eval.update import METRICS, mean_update_scores
 
     row = {k: 1.0 for k in METRICS}
-    scenes = {"a": {m: dict(row) for m in ("reference", "scratch", "paper", "ours")} | {"fading_db": {"ours": 0.0}},
+    scenes = {"a": {m: dict(row) for m in ("reference", "scratch", "paper", "ours")}
+              | {"fading_db": {"ours": 0.0}, "fading_db_all_unseen": {"ours": 0.4}},
               "b": {m: dict(row, psnr=3.0, lpips=None) for m in ("reference", "scratch", "paper", "ours")}
-              | {"fading_db": {"ours": 0.2}}}
+              | {"fading_db": {"ours": 0.2}, "fading_db_all_unseen": {"ours": 0.6}}}
     mean = mean_update_scores(scenes)
-    assert set(mean) == {"reference", "scratch", "paper", "ours", "fading_db"}
+    assert set(mean) == {"reference", "scratch", "paper", "ours", "fading_db", "fading_db_all_unseen"}
     assert mean["ours"]["psnr"] == 2.0 and mean["ours"]["lpips"] == 1.0 and mean["fading_db"]["ours"] == 0.1
+    assert mean["fading_db_all_unseen"]["ours"] == 0.5
+
+
+def test_the_fading_check_leaves_out_where_the_round_changed_the_site(tmp_path):
+    """At a survey view the image hull of a changed object's 3D box is no longer what the survey
+    photo shows; a real capture (no manifest) has no such region."""
+    from oscd_core.camera import Camera
+    from oscd_core.eval.campaign import changes_hull
+    from oscd_core.eval.update import round_changes
+
+    cam = Camera.look_at([0, 0, -5.0], [0, 0, 0], [0, -1, 0], 50.0, 50.0, 32, 24, 64, 48)
+    box = {"min": [-0.5, -0.5, -0.5], "max": [0.5, 0.5, 0.5]}
+    hull = changes_hull(cam, [{"box_before": box, "box_after": None}])
+    assert hull[24, 32] and not hull[0, 0] and 0.02 < hull.mean() < 0.2
+    moved = changes_hull(cam, [{"box_before": box, "box_after": {"min": [1.5, -0.5, -0.5], "max": [2.5, 0.5, 0.5]}}])
+    assert (moved & hull).sum() == hull.sum() and moved.sum() > 1.5 * hull.sum()
+    assert not changes_hull(cam, []).any()
+    assert round_changes(tmp_path) == []
 
 
 def relit_ground(seed: int, n_cams: int, gain: float, bias: float):

@@ -39,16 +39,17 @@ def print_table(doc: dict) -> None:
     """Per scene and mean: one row per method, plus the fading check."""
     head = f"{'scene':<24}{'method':<11}" + "".join(f"{c:>10}" for c in ("psnr", "ssim", "lpips", "psnr_in",
                                                                        "psnr_out", "gaussians", "seconds"))
-    head += f"{'fading dB':>10}"
+    head += f"{'fading dB':>10}{'(all)':>8}"
     typer.echo(head)
     typer.echo("-" * len(head))
     for name, s in [*doc["scenes"].items(), ("mean", doc["mean"])]:
         for m in ("reference", "scratch", "paper", "ours"):
             if m not in s:
                 continue
-            fading = s.get("fading_db", {}).get(m)
+            fading, every = (s.get(k, {}).get(m) for k in ("fading_db", "fading_db_all_unseen"))
             typer.echo(f"{name:<24}{m:<11}" + "".join(_fmt(s[m].get(k), k) for k in COLS)
-                       + (f"{fading:>10.3f}" if fading is not None else f"{'-':>10}"))
+                       + (f"{fading:>10.3f}" if fading is not None else f"{'-':>10}")
+                       + (f"{every:>8.3f}" if every is not None else f"{'-':>8}"))
 
 
 def _reference(scene: Path, cache: Path, reference_cache: Path):

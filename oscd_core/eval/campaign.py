@@ -54,6 +54,16 @@ def box_hull(cam: Camera, box: Mapping) -> np.ndarray:
     return out.astype(bool)
 
 
+def changes_hull(cam: Camera, changes: list[Mapping]) -> np.ndarray:
+    """H×W bool: the union of the image hulls of the changes' 3D boxes (before and after)."""
+    m = np.zeros((cam.height, cam.width), bool)
+    for c in changes:
+        for key in ("box_before", "box_after"):
+            if c.get(key):
+                m |= box_hull(cam, c[key])
+    return m
+
+
 def stale_regions(site: str | Path, k: int, kind: str | None = None) -> dict[str, np.ndarray]:
     """Per frame of round k (by stem): the pixels that only earlier rounds' changes cover
     (only those of one `kind` of change: added, removed, moved, surface)."""
@@ -79,12 +89,7 @@ def stale_regions_by_kind(site: str | Path, k: int, kinds: list[str | None] | No
         if g is not None:
             g = _fit(g, (cam.height, cam.width))
         for kind in kinds:
-            m = np.zeros((cam.height, cam.width), bool)
-            for c in earlier:
-                if kind is None or c["kind"] == kind:
-                    for key in ("box_before", "box_after"):
-                        if c.get(key):
-                            m |= box_hull(cam, c[key])
+            m = changes_hull(cam, [c for c in earlier if kind is None or c["kind"] == kind])
             if g is not None:
                 m &= ~g
             out[kind][stem] = m

@@ -8,7 +8,10 @@ schedule, initialised from the inference model's points), (c) the paper-faithful
 SSIM / LPIPS (VGG) on the held-out frames, PSNR inside and outside the GT change
 masks, Gaussians, seconds. Fading: PSNR at reference views against the reference
 images, over the pixels that no Gaussian seen by an inference frame renders, relative
-to the reference itself (positive = the method lost that much there).
+to the reference itself (positive = the method lost that much there); on a synthetic site
+the image hulls of the round's changed objects (3D boxes from its manifest) are left out:
+there the survey photo no longer shows the site, so a correct update differs from it
+(`fading_db_all_unseen` keeps them).
 
 Masks fed to the updates are the GT masks by default (`masks=None`): the benchmark
 measures the update, not detection; pass {frame stem: H×W bool} for detected masks.
@@ -28,6 +31,7 @@ import numpy as np
 import torch
 
 from ..camera import Camera
+from ..errors import InputError
 from ..change.scene import SceneLayout
 from ..gaussians import Gaussians
 from ..io import list_images, load_gt_masks, read_colmap_model, read_image
@@ -36,7 +40,9 @@ from ..recon.train import TrainConfig, resize_view, train_reference
 from ..render import rasterize
 from ..update import UpdateConfig, update_scene
 from ..update.masks import resize_mask
+from ..synthetic.generate import load_manifest
 from ..update.unseen import unseen_pixels
+from .campaign import changes_hull
 
 log = logging.getLogger(__name__)
 
@@ -128,7 +134,8 @@ def benchmark_update_scene(scene: str | Path, reference: Gaussians, train_preset
                            with_lpips: bool = True, cache_dir: str | Path | None = None,
                            progress: bool = False) -> dict:
     """(a)–(d) of the protocol on one scene; returns {method: {metric: value}, "fading_db":
-    {method: dB}, "n_train", "n_heldout", "n_fading_pixels", "update": {method: info}}.
+    {method: dB}, "fading_db_all_unseen", "n_train", "n_heldout", "n_fading_pixels", "n_unseen_pixels",
+    "update": {method: info}}.
     cache_dir: keeps method (b)'s Gaussians and seconds there (`scratch_<hash>.ply` / `.json`,
     hashed over the training settings and the frame count) so a re-run trains from scratch
     only once per scene and training preset."""
@@ -167,22 +174,41 @@ def benchmark_update_scene(scene: str | Path, reference: Gaussians, train_preset
     for method, g in scenes.items():
         out[method] = {**image_scores(g, eval_views, backend, with_lpips), "gaussians": len(g),
                        "seconds": round(seconds[method], 2)}
-    unseen = unseen_pixels(reference, [c for _, c in frames], ref_cams)
+    unseen_all = unseen_pixels(reference, [c for _, c in frames], ref_cams)
+    changes = round_changes(scene)
+    unseen = [u & ~changes_hull(cam, changes) for u, cam in zip(unseen_all, ref_cams)]
     rv = [(im, cam) for _, im, cam in ref_views]
-    base = _pooled_psnr(reference, rv, unseen, backend)
-    out["fading_db"] = {m: (None if base is None else round(base - _pooled_psnr(scenes[m], rv, unseen, backend), 3))
-                        for m in scenes if m != "reference"}
+
+    def fading(pixels):
+        base = _pooled_psnr(reference, rv, pixels, backend)
+        return {m: (None if base is None else round(base - _pooled_psnr(scenes[m], rv, pixels, backend), 3))
+                for m in scenes if m != "reference"}
+
+    out["fading_db"] = fading(unseen)
+    out["fading_db_all_unseen"] = fading(unseen_all)
     out.update({"n_train": len(train), "n_heldout": len(held), "n_fading_pixels": int(sum(m.sum() for m in unseen)),
+                "n_unseen_pixels": int(sum(m.sum() for m in unseen_all)),
                 "masks": "gt" if masks is None else "given", "update": info})
     return out
+
+
+def round_changes(scene: str | Path) -> list[dict]:
+    """The changes of the scene's inference round (round 1) from its synthetic manifest, with
+    their 3D boxes; [] for a scene without one (real captures)."""
+    try:
+        manifest = load_manifest(scene)
+    except InputError:
+        return []
+    return [c for c in manifest.get("changes", []) if c.get("round", 1) == 1]
 
 
 def mean_update_scores(scenes: Mapping[str, dict]) -> dict:
     """{method: {metric: mean over scenes}, "fading_db": {method: mean}} of per-scene results."""
     methods = [m for m in METHODS if any(m in s for s in scenes.values())]
     mean = {m: {k: _mean(s[m].get(k) for s in scenes.values() if m in s) for k in METRICS} for m in methods}
-    fading_methods = {k for s in scenes.values() for k in s.get("fading_db", {})}
-    mean["fading_db"] = {m: _mean(s.get("fading_db", {}).get(m) for s in scenes.values()) for m in sorted(fading_methods)}
+    for key in ("fading_db", "fading_db_all_unseen"):
+        fading_methods = {k for s in scenes.values() for k in s.get(key, {})}
+        mean[key] = {m: _mean(s.get(key, {}).get(m) for s in scenes.values()) for m in sorted(fading_methods)}
     return mean
 
 
