@@ -100,6 +100,31 @@ def test_projected_values_let_a_gaussian_below_zero_be_flagged_again(wall_state)
     assert min(found[True]) > 0.8
 
 
+def test_a_value_ceiling_lets_a_gaussian_seen_unchanged_again_come_back(wall_state):
+    """m is clamped to [0, 1], so c far above 1 adds nothing, but a Gaussian pushed there needs
+    as many steps back when later views see it unchanged: with `max_value` 1 the square's
+    mask clears after far fewer steps of change-free cues."""
+    g, cams, cues = wall_state
+    quiet = [torch.zeros_like(c).reshape(-1) for c, _ in cues]
+    steps_back = {}
+    for ceiling in (None, 1.0):
+        st = _state(g, cams, cues, project_values=True, max_value=ceiling)
+        st.d.fill_(20.0)                                         # c = 6.1: a long push up
+        fusion.fusion_step(st, 0)
+        c = st.config.value_offset + st.config.value_scale * st.d
+        assert (float(c.max()) <= 1.0 + 1e-5) if ceiling else float(c.max()) > 5.0
+        squares = [inside for _, inside in cues]
+        for i, v in enumerate(st.views):
+            v.cue = quiet[i]
+        k = 0
+        while any(st.mask(i)[sq].mean() > 0.5 for i, sq in enumerate(squares)) and k < 5000:
+            fusion.fusion_step(st, k % len(cams))
+            k += 1
+        steps_back[ceiling] = k
+    assert 0 < steps_back[1.0] < 0.5 * steps_back[None], steps_back
+    assert ChangeConfig.preset("cpu").fusion.max_value == 1.0 and ChangeConfig.preset("paper").fusion.max_value is None
+
+
 def test_sparse_path_matches_autograd_rasteriser(wall_state):
     g, cams, cues = wall_state
     st = _state(g, cams, cues)

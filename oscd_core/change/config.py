@@ -84,6 +84,13 @@ class FusionConfig(BaseModel):
                                  "refined F1 0.769 / 0.785 against 0.831 / 0.837 with the projection. On s15's 1000-"
                                  "frame round it loses: 0.831 / 0.832 → 0.809 / 0.798. 25-frame rounds and the real "
                                  "sites move within ±0.01 (README). The cpu/gpu presets use it")
+    max_value: float | None = Field(None, gt=0.0, description="after every Adam step d is projected so that "
+                                    "c ≤ this (None: no ceiling, the official code). m is clamped to [0, 1], so a "
+                                    "c far above 1 says nothing more, but a Gaussian pushed there takes as many "
+                                    "steps to come back when later views see it unchanged. The cpu/gpu presets "
+                                    "use 1: the 1000-frame dev s15 round 0.815 / 0.805 → 0.824 / 0.816 online / "
+                                    "refined, s11's 0.829 / 0.835 → 0.828 / 0.837; 25-frame rounds and the real "
+                                    "sites within ±0.004 (README)")
     mask_threshold: float = Field(0.5, description="binary mask: m > mask_threshold")
     mask_rule: Literal["fused", "fused_cue"] = Field(
         "fused", description="'fused' = the method's m > mask_threshold (the paper); 'fused_cue' = "
@@ -273,7 +280,7 @@ PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "offline_steps": 300
 #: this project's masks and refinement (chosen on the dev and real suites together, README)
 OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "refine_steps": None, "refine_steps_per_view": 25,
               "offline_steps": None, "min_weight": 3e-3, "min_reference_alpha": 0.2, "project_values": True,
-              "support_cue": 0.9}
+              "support_cue": 0.9, "max_value": 1.0}
 
 CHANGE_PRESETS: dict[str, dict] = {
     # 2-core CPU (the default): frames up to 640 px (the 320x240 dev suite at full size), the

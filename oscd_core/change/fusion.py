@@ -27,7 +27,7 @@ from ..camera import Camera
 from ..render import blend_weights, rasterize
 from .config import FusionConfig
 from .densify import effective_render, effective_transpose, split_step
-from .representation import ChangeState, ChangeView, change_values, ssf_loss, value_floor
+from .representation import ChangeState, ChangeView, change_values, ssf_loss, value_ceiling, value_floor
 
 log = logging.getLogger(__name__)
 
@@ -92,6 +92,8 @@ def adam_update(state: ChangeState, grad: torch.Tensor) -> None:
     state.d.addcdiv_(state.exp_avg, denom, value=-cfg.lr / bc1)
     if cfg.project_values:
         state.d.clamp_(min=value_floor(cfg))
+    if cfg.max_value is not None:
+        state.d.clamp_(max=value_ceiling(cfg))
 
 
 def fusion_step(state: ChangeState, i: int, path: str | None = None, backend: str = "torch") -> float:

@@ -45,6 +45,13 @@ def value_floor(config: FusionConfig) -> float:
     return (1e-6 - config.value_offset) / config.value_scale
 
 
+def value_ceiling(config: FusionConfig) -> float | None:
+    """The d at which c = `max_value` (None: no ceiling)."""
+    if config.max_value is None:
+        return None
+    return (config.max_value - config.value_offset) / config.value_scale
+
+
 def supported_regions(mask: np.ndarray, support: np.ndarray, min_pixels: float) -> np.ndarray:
     """The 8-connected regions of `mask` that hold at least `min_pixels` (and at least one) pixels
     of `support` (H×W bool each)."""
