@@ -31,16 +31,16 @@ import numpy as np
 import torch
 
 from ..camera import Camera
-from ..errors import InputError
 from ..change.scene import SceneLayout
+from ..errors import InputError
 from ..gaussians import Gaussians
 from ..io import list_images, load_gt_masks, read_colmap_model, read_image
 from ..metrics import psnr, ssim
 from ..recon.train import TrainConfig, resize_view, train_reference
 from ..render import rasterize
+from ..synthetic.generate import load_manifest
 from ..update import UpdateConfig, update_scene
 from ..update.masks import resize_mask
-from ..synthetic.generate import load_manifest
 from ..update.unseen import unseen_pixels
 from .campaign import changes_hull
 
