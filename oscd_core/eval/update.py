@@ -90,13 +90,20 @@ def image_scores(g: Gaussians, views: list[tuple[np.ndarray, Camera, np.ndarray]
     return {k: _mean(r[k] for r in rows) for k in ("psnr", "ssim", "lpips", "psnr_changed", "psnr_unchanged")}
 
 
-def _pooled_psnr(g: Gaussians, views, masks, backend: str) -> float | None:
-    a, b = [], []
-    for (image, cam), m in zip(views, masks):
-        if m.any():
-            a.append(_render(g, cam, backend)[m])
-            b.append(image[m])
-    return psnr(np.concatenate(a), np.concatenate(b)) if a else None
+def _pooled_psnr(g: Gaussians, views, mask_sets, backend: str) -> list[float | None]:
+    """Per set of masks (one H×W bool per view): the PSNR of `g`'s renders against the images
+    over the masked pixels of every view, pooled (None: no pixel); each view is rendered once."""
+    a, b = [[] for _ in mask_sets], [[] for _ in mask_sets]
+    for k, (image, cam) in enumerate(views):
+        masks = [s[k] for s in mask_sets]
+        if not any(m.any() for m in masks):
+            continue
+        r = _render(g, cam, backend)
+        for j, m in enumerate(masks):
+            if m.any():
+                a[j].append(r[m])
+                b[j].append(image[m])
+    return [psnr(np.concatenate(x), np.concatenate(y)) if x else None for x, y in zip(a, b)]
 
 
 def _load_views(folder: Path, cameras: dict[str, Camera], max_side: int):
@@ -179,13 +186,11 @@ def benchmark_update_scene(scene: str | Path, reference: Gaussians, train_preset
     unseen = [u & ~changes_hull(cam, changes) for u, cam in zip(unseen_all, ref_cams)]
     rv = [(im, cam) for _, im, cam in ref_views]
 
-    def fading(pixels):
-        base = _pooled_psnr(reference, rv, pixels, backend)
-        return {m: (None if base is None else round(base - _pooled_psnr(scenes[m], rv, pixels, backend), 3))
-                for m in scenes if m != "reference"}
-
-    out["fading_db"] = fading(unseen)
-    out["fading_db_all_unseen"] = fading(unseen_all)
+    sets = (unseen, unseen_all)
+    base = _pooled_psnr(reference, rv, sets, backend)
+    after = {m: _pooled_psnr(scenes[m], rv, sets, backend) for m in scenes if m != "reference"}
+    for j, key in enumerate(("fading_db", "fading_db_all_unseen")):
+        out[key] = {m: None if base[j] is None else round(base[j] - a[j], 3) for m, a in after.items()}
     out.update({"n_train": len(train), "n_heldout": len(held), "n_fading_pixels": int(sum(m.sum() for m in unseen)),
                 "n_unseen_pixels": int(sum(m.sum() for m in unseen_all)),
                 "masks": "gt" if masks is None else "given", "update": info})
