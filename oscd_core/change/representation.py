@@ -45,10 +45,8 @@ def value_floor(config: FusionConfig) -> float:
     return (1e-6 - config.value_offset) / config.value_scale
 
 
-def value_ceiling(config: FusionConfig) -> float | None:
-    """The d at which c = `max_value` (None: no ceiling)."""
-    if config.max_value is None:
-        return None
+def value_ceiling(config: FusionConfig) -> float:
+    """The d at which c = `max_value` (set)."""
     return (config.max_value - config.value_offset) / config.value_scale
 
 
