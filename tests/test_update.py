@@ -221,9 +221,25 @@ def test_benchmark_mean_has_the_documented_shape():
               "b": {m: dict(row, psnr=3.0, lpips=None) for m in ("reference", "scratch", "paper", "ours")}
               | {"fading_db": {"ours": 0.2}, "fading_db_all_unseen": {"ours": 0.6}}}
     mean = mean_update_scores(scenes)
-    assert set(mean) == {"reference", "scratch", "paper", "ours", "fading_db", "fading_db_all_unseen"}
+    assert set(mean) == {"reference", "scratch", "paper", "ours", "fading_db", "fading_db_all_unseen", "targets"}
     assert mean["ours"]["psnr"] == 2.0 and mean["ours"]["lpips"] == 1.0 and mean["fading_db"]["ours"] == 0.1
     assert mean["fading_db_all_unseen"]["ours"] == 0.5
+
+
+def test_the_benchmark_states_the_issue_targets():
+    from oscd_core.eval.update import update_targets
+
+    scores = {"scratch": {"psnr": 30.0, "lpips": 0.2, "psnr_changed": 29.0, "seconds": 400.0},
+              "paper": {"psnr": 25.0, "lpips": 0.3, "psnr_changed": 20.0, "seconds": 100.0},
+              "ours": {"psnr": 30.5, "lpips": 0.19, "psnr_changed": 28.0, "seconds": 200.0},
+              "fading_db": {"ours": 0.05}}
+    t = update_targets(scores)
+    assert t == {"psnr_over_scratch": 0.5, "psnr_over_paper": 5.5, "lpips_over_scratch": -0.01,
+                 "psnr_changed_over_scratch": -1.0, "time_ratio": 2.0, "fading_db": 0.05}
+    scores["ours"]["lpips"] = None
+    del scores["paper"]
+    t = update_targets(scores)
+    assert t["lpips_over_scratch"] is None and t["psnr_over_paper"] is None and t["time_ratio"] == 2.0
 
 
 def test_the_fading_check_leaves_out_where_the_round_changed_the_site(tmp_path):

@@ -50,6 +50,14 @@ def print_table(doc: dict) -> None:
             typer.echo(f"{name:<24}{m:<11}" + "".join(_fmt(s[m].get(k), k) for k in COLS)
                        + (f"{fading:>10.3f}" if fading is not None else f"{'-':>10}")
                        + (f"{every:>8.3f}" if every is not None else f"{'-':>8}"))
+    t_keys = ("psnr_over_scratch", "psnr_over_paper", "lpips_over_scratch", "psnr_changed_over_scratch",
+              "time_ratio", "fading_db")
+    typer.echo("\ntargets: (d) − (b) PSNR ≥ 1.0, (d) − (c) ≥ 0.3, (d) − (b) LPIPS ≤ 0, (d) − (b) inside the "
+               "masks ≥ −1.0, (b) s / (d) s ≥ 8, fading ≤ 0.1 dB")
+    typer.echo(f"{'scene':<24}" + "".join(f"{k.replace('_over_', '−'):>22}" for k in t_keys))
+    for name, s in [*doc["scenes"].items(), ("mean", doc["mean"])]:
+        t = s.get("targets") or {}
+        typer.echo(f"{name:<24}" + "".join(f"{'-':>22}" if t.get(k) is None else f"{t[k]:>22.3f}" for k in t_keys))
 
 
 def _reference(scene: Path, cache: Path, reference_cache: Path):

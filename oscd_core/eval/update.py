@@ -194,6 +194,7 @@ def benchmark_update_scene(scene: str | Path, reference: Gaussians, train_preset
     out.update({"n_train": len(train), "n_heldout": len(held), "n_fading_pixels": int(sum(m.sum() for m in unseen)),
                 "n_unseen_pixels": int(sum(m.sum() for m in unseen_all)),
                 "masks": "gt" if masks is None else "given", "update": info})
+    out["targets"] = update_targets(out)
     return out
 
 
@@ -207,13 +208,31 @@ def round_changes(scene: str | Path) -> list[dict]:
     return [c for c in manifest.get("changes", []) if c.get("round", 1) == 1]
 
 
+def update_targets(scores: Mapping) -> dict:
+    """The issue's comparisons in one scene's (or the mean's) scores: (d) ours minus (b) scratch
+    and (c) paper rules in held-out PSNR, (d) − (b) in LPIPS and in PSNR inside the change masks,
+    (b) seconds / (d) seconds, and (d)'s fading (None where a figure is missing)."""
+    def diff(method: str, key: str):
+        a, b = scores.get("ours", {}).get(key), scores.get(method, {}).get(key)
+        return None if a is None or b is None else round(a - b, 3)
+
+    ours_s, scratch_s = scores.get("ours", {}).get("seconds"), scores.get("scratch", {}).get("seconds")
+    return {"psnr_over_scratch": diff("scratch", "psnr"), "psnr_over_paper": diff("paper", "psnr"),
+            "lpips_over_scratch": diff("scratch", "lpips"),
+            "psnr_changed_over_scratch": diff("scratch", "psnr_changed"),
+            "time_ratio": round(scratch_s / ours_s, 2) if ours_s and scratch_s is not None else None,
+            "fading_db": scores.get("fading_db", {}).get("ours")}
+
+
 def mean_update_scores(scenes: Mapping[str, dict]) -> dict:
-    """{method: {metric: mean over scenes}, "fading_db": {method: mean}} of per-scene results."""
+    """{method: {metric: mean over scenes}, "fading_db": {method: mean}, "targets":
+    `update_targets` of those means} of per-scene results."""
     methods = [m for m in METHODS if any(m in s for s in scenes.values())]
     mean = {m: {k: _mean(s[m].get(k) for s in scenes.values() if m in s) for k in METRICS} for m in methods}
     for key in ("fading_db", "fading_db_all_unseen"):
         fading_methods = {k for s in scenes.values() for k in s.get(key, {})}
         mean[key] = {m: _mean(s.get(key, {}).get(m) for s in scenes.values()) for m in sorted(fading_methods)}
+    mean["targets"] = update_targets(mean)
     return mean
 
 
