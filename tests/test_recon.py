@@ -78,6 +78,24 @@ def test_densification_clones_and_splits_with_adam_state():
     assert len(torch.unique(tr.ids)) == len(tr)
 
 
+def test_densification_does_not_depend_on_the_global_generator():
+    """Split samples come from the trainer's own seeded stream: whatever drew from torch's
+    global generator before (a model built lazily, another stage), the result is the same."""
+    def split_once(draws_before: int) -> torch.Tensor:
+        torch.randn(draws_before)
+        tr = Trainer(known_scene(50), TrainConfig.preset("test").model_copy(update={"percent_dense": 0.0}),
+                     extent=1.0)
+        tr.grad_accum[:] = 1.0
+        tr.denom[:] = 1.0
+        with torch.no_grad():
+            tr.p["opacity_logits"][:] = 3.0
+        tr.densify_and_prune(prune_big=False)
+        return tr.p["means"].detach().clone()
+
+    a, b = split_once(0), split_once(1000)
+    assert len(a) == 100 and torch.equal(a, b)
+
+
 def test_mismatched_inputs_are_clear_errors():
     cams = ring_cameras(3)
     with pytest.raises(InputError, match="one camera per image"):

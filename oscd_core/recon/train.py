@@ -123,7 +123,8 @@ class Trainer:
     GEOMETRY = ("means", "log_scales", "quats", "opacity_logits")
 
     def __init__(self, g: Gaussians, cfg: TrainConfig, extent: float, active: torch.Tensor | None = None,
-                 frozen_params: Sequence[str] = NAMES, next_id: int | None = None):
+                 frozen_params: Sequence[str] = NAMES, next_id: int | None = None,
+                 generator: torch.Generator | None = None):
         self.cfg, self.extent = cfg, extent
         self.ids = g.ids.clone()
         self.next_id = max(g.next_id(), 0 if next_id is None else int(next_id))
@@ -135,6 +136,11 @@ class Trainer:
             "opacity_logits": g.opacity_logits, "sh_dc": g.sh[:, :1], "sh_rest": g.sh[:, 1:],
         }
         self.p = {k: v.detach().clone().requires_grad_(True) for k, v in self.p.items()}
+        # densification's split samples come from this stream (its own, seeded from the settings,
+        # unless the caller shares one between phases), so a run does not depend on what else drew
+        # from torch's global generator before it in the process (e.g. a model built lazily)
+        self.generator = generator if generator is not None else \
+            torch.Generator(device=g.means.device).manual_seed(int(cfg.seed))
         lrs = {"means": cfg.lr_means_init * extent, "log_scales": cfg.lr_scale, "quats": cfg.lr_rotation,
                "opacity_logits": cfg.lr_opacity, "sh_dc": cfg.lr_sh_dc, "sh_rest": cfg.lr_sh_rest}
         self.opt = torch.optim.Adam([{"params": [self.p[k]], "lr": lrs[k], "name": k} for k in self.NAMES],
@@ -253,7 +259,8 @@ class Trainer:
             idx = torch.nonzero(split).squeeze(1)
             rot = self.gaussians().select(idx).rotations()
             s = scales[idx]
-            samples = torch.randn(2, len(idx), 3, device=s.device) * s
+            gen = self.generator
+            samples = torch.randn(2, len(idx), 3, device=gen.device, generator=gen).to(s.device) * s
             offs = (rot[None] @ samples[..., None]).squeeze(-1)
             for k, v in self.p.items():
                 rep = v.detach()[idx].repeat(2, *([1] * (v.dim() - 1)))
@@ -328,7 +335,6 @@ def train_reference(images: Sequence[np.ndarray], cameras: Sequence[Camera], poi
                          f"{len(cameras)} cameras)")
     if init is None and (points is None or len(points) == 0):
         raise ReconstructionError("no sparse points to initialise the Gaussians from")
-    torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     data = [resize_view(np.asarray(img, dtype=np.float32), cam, cfg.max_side) for img, cam in zip(images, cameras)]
     train_idx, held_idx = split_views(len(data), cfg.holdout_every)

@@ -111,7 +111,8 @@ def _masked_loss(render: torch.Tensor, target: torch.Tensor, keep: torch.Tensor,
 
 def optimise_merged(merged: Gaussians, active: torch.Tensor, targets: Sequence[torch.Tensor],
                     cameras: Sequence[Camera], extent: float, config: UpdateConfig, next_id: int,
-                    replay: Sequence[ReplayView] = (), progress: bool = True) -> tuple[Gaussians, int, torch.Tensor]:
+                    replay: Sequence[ReplayView] = (), progress: bool = True,
+                    generator: torch.Generator | None = None) -> tuple[Gaussians, int, torch.Tensor]:
     """Train the merged set on the frames; returns (Gaussians, next free id, N bool
     'colour changed' over the result's rows)."""
     if config.global_iterations <= 0:
@@ -126,7 +127,7 @@ def optimise_merged(merged: Gaussians, active: torch.Tensor, targets: Sequence[t
     color_ids = None                  # 'seen': ids outside the changed region whose colour may move
     if color_free and mode == "seen":
         color_ids = merged.ids[changed_region(merged, cameras, None, config.active_min_weight)]
-    tr = Trainer(merged, tcfg, extent, active=active, frozen_params=frozen, next_id=next_id)
+    tr = Trainer(merged, tcfg, extent, active=active, frozen_params=frozen, next_id=next_id, generator=generator)
 
     def colour_fixed_rows() -> torch.Tensor | None:
         """'seen': rows whose colour stays (outside the changed region and faint); rows change

@@ -93,7 +93,7 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
         masks = [masks.get(i) for i in range(len(frames))]
     if len(masks) != len(frames):
         raise InputError(f"update_scene: {len(frames)} frames but {len(masks)} masks")
-    torch.manual_seed(cfg.seed)
+    generator = torch.Generator().manual_seed(int(cfg.seed))   # one stream for both training phases
     t = {}
     t0 = time.perf_counter()
     reference = reference.detach().to("cpu")
@@ -155,7 +155,7 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
         if cfg.selective_background == "reference":
             backgrounds = [match_colors(c, im, torch.from_numpy(~m)) for c, im, m in zip(ref_color, images, targets)]
         new, nid = reconstruct_selected(new, images, [torch.from_numpy(m) for m in targets], cams, extent, cfg,
-                                        nid + len(new), progress, backgrounds)
+                                        nid + len(new), progress, backgrounds, generator)
         nid = max(nid, new.next_id())
     else:
         new = reference.select(torch.zeros(len(reference), dtype=torch.bool))
@@ -180,7 +180,7 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
         replay = replay_views(reference, changed_ref, new, work, cfg)
     t["merge"] = time.perf_counter() - t1
     t1 = time.perf_counter()
-    result, nid, _ = optimise_merged(merged, active, images, cams, extent, cfg, nid, replay, progress)
+    result, nid, _ = optimise_merged(merged, active, images, cams, extent, cfg, nid, replay, progress, generator)
     nid = max(nid, result.next_id())
     t["global"] = time.perf_counter() - t1
 

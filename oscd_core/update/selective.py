@@ -66,8 +66,8 @@ def match_colors(render: torch.Tensor, image: torch.Tensor, where: torch.Tensor)
 
 def reconstruct_selected(new: Gaussians, targets: Sequence[torch.Tensor], masks: Sequence[torch.Tensor],
                          cameras: Sequence[Camera], extent: float, config: UpdateConfig, next_id: int,
-                         progress: bool = True, backgrounds: Sequence[torch.Tensor] | None = None
-                         ) -> tuple[Gaussians, int]:
+                         progress: bool = True, backgrounds: Sequence[torch.Tensor] | None = None,
+                         generator: torch.Generator | None = None) -> tuple[Gaussians, int]:
     """Train `new` alone on targets·masks (H×W×3 and H×W tensors), or composited over
     `backgrounds` (H×W×3 renders of the reference; module docstring); returns the
     trained Gaussians and the next free id (densification hands out ids from `next_id`)."""
@@ -75,7 +75,7 @@ def reconstruct_selected(new: Gaussians, targets: Sequence[torch.Tensor], masks:
     if len(new) == 0 or not views or config.selective_iterations <= 0:
         return new, next_id
     tcfg = phase_config(config, config.selective_iterations, config.selective_max_gaussians, new.sh_degree)
-    tr = Trainer(new, tcfg, extent, next_id=next_id)
+    tr = Trainer(new, tcfg, extent, next_id=next_id, generator=generator)
     if not config.learn_new_positions:
         for group in tr.opt.param_groups:
             if group["name"] == "means":
