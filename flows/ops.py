@@ -12,12 +12,15 @@ admit one flow per site on one host.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
+import socket
 import threading
 import time
 import warnings
 from contextlib import contextmanager
+from pathlib import Path
 from typing import Any
 
 from oscd_core.errors import InputError, StoreError
@@ -30,6 +33,8 @@ ROUND_EVENT = "oscd.round.completed"
 OSCD_LOGGERS = "oscd_core,storage,tasks,flows"
 #: seconds a flow waits for its site's concurrency slot; unset: as long as it takes
 SLOT_TIMEOUT_ENV = "OSCD_SITE_SLOT_TIMEOUT"
+#: the shortest lease Prefect's API grants (s); a shorter `lease_s` still sets the heartbeat
+MIN_LEASE_S = 60.0
 
 
 def site_limit_name(site_id: str) -> str:
@@ -66,8 +71,13 @@ def site_slot(site_id: str, timeout: float | None = None, lease_s: float = 120.0
     Prefect API, waits here (or, after `timeout` s — default $OSCD_SITE_SLOT_TIMEOUT —
     fails with one StoreError). The slot is a lease renewed every `lease_s`/3 s: a killed
     holder's lease expires after `lease_s`, and a Prefect server running its services
-    (`oscd server`) then revokes it. Outside a flow run, or when the API refuses
-    global concurrency limits, a no-op with a logged note (the site's file locks still hold).
+    (`oscd server`) then revokes it. Prefect's zero-setup ephemeral server runs no such
+    service and forgets its leases when its process ends, so there a killed holder's slot
+    would stay taken for good: the holder also keeps a heartbeat record in PREFECT_HOME
+    (`SlotRecord`), and a waiter that finds the record older than `lease_s`, or none after
+    waiting `lease_s`, frees the slot (one warning) and takes it. Outside a flow run, or when
+    the API refuses global concurrency limits, a no-op with a logged note (the site's file
+    locks still hold).
 
     (Prefect's `concurrency()` context manager leaves a timed-out acquisition queued in
     its per-limit service, which then blocks the next one in the same process; hence this
@@ -89,16 +99,20 @@ def site_slot(site_id: str, timeout: float | None = None, lease_s: float = 120.0
                      site_id, exc)
             yield None
             return
-        deadline = None if timeout is None else time.monotonic() + timeout
+        record = SlotRecord(name) if _ephemeral(client) else None
+        started = time.monotonic()
+        deadline = None if timeout is None else started + timeout
         noted = False
         while True:
             try:
                 resp = client.increment_concurrency_slots_with_lease(names=[name], slots=1, mode="concurrency",
-                                                                     lease_duration=lease_s)
+                                                                     lease_duration=max(lease_s, MIN_LEASE_S))
                 break
             except httpx.HTTPStatusError as exc:
                 if exc.response.status_code != 423:
                     raise
+            if record is not None and record.reclaim_if_dead(client, lease_s, time.monotonic() - started):
+                continue
             if deadline is not None and time.monotonic() >= deadline:
                 raise StoreError(f"site {site_id!r} is busy: another flow holds its concurrency slot {name} "
                                  f"(waited {timeout:g} s); one round per site at a time")
@@ -108,13 +122,17 @@ def site_slot(site_id: str, timeout: float | None = None, lease_s: float = 120.0
             time.sleep(1.0 if deadline is None else max(0.05, min(1.0, deadline - time.monotonic())))
         lease = resp.json()["lease_id"]
         log.info("site %s: holding the concurrency slot %s", site_id, name)
+        if record is not None:
+            record.beat(lease)
         stop = threading.Event()
 
         def renew() -> None:
             with get_client(sync_client=True) as c:
                 while not stop.wait(lease_s / 3):
                     try:
-                        c.renew_concurrency_lease(lease, lease_duration=lease_s)
+                        c.renew_concurrency_lease(lease, lease_duration=max(lease_s, MIN_LEASE_S))
+                        if record is not None:
+                            record.beat(lease)
                     except Exception as exc:  # noqa: BLE001 - retried at the next period
                         log.warning("site %s: renewing the lease of %s failed (%s)", site_id, name, exc)
 
@@ -126,6 +144,70 @@ def site_slot(site_id: str, timeout: float | None = None, lease_s: float = 120.0
             stop.set()
             renewer.join(10)
             client.release_concurrency_slots_with_lease(lease)
+            if record is not None:
+                record.clear(lease)
+
+
+def _ephemeral(client) -> bool:
+    """True when `client` talks to Prefect's zero-setup ephemeral server (no services)."""
+    from prefect.client.base import ServerType
+
+    return getattr(client, "server_type", None) == ServerType.EPHEMERAL
+
+
+class SlotRecord:
+    """The heartbeat of a site slot's holder on an ephemeral Prefect server:
+    `$PREFECT_HOME/oscd-slots/<limit>.json` = {lease, pid, host, beat (epoch s)}, rewritten
+    at every lease renewal and removed at release. The processes that share an ephemeral
+    server's database share its PREFECT_HOME, so they see each other's records."""
+
+    def __init__(self, name: str):
+        from prefect.settings import PREFECT_HOME
+
+        self.name = name
+        self.path = Path(PREFECT_HOME.value()).expanduser() / "oscd-slots" / f"{name}.json"
+
+    def read(self) -> dict | None:
+        try:
+            return json.loads(self.path.read_text())
+        except (OSError, ValueError):
+            return None
+
+    def beat(self, lease) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}")
+        tmp.write_text(json.dumps({"lease": str(lease), "pid": os.getpid(), "host": socket.gethostname(),
+                                   "beat": time.time()}))
+        os.replace(tmp, self.path)
+
+    def clear(self, lease) -> None:
+        rec = self.read()
+        if rec is not None and rec.get("lease") == str(lease):
+            self.path.unlink(missing_ok=True)
+
+    def reclaim_if_dead(self, client, lease_s: float, waited_s: float) -> bool:
+        """Free the slot when its holder stopped renewing: its record is older than
+        `lease_s`, or there is none and this waiter has waited `lease_s`. Decided and done
+        under a file lock, so that of several waiters one frees it. True when freed."""
+        import fcntl
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.path.with_suffix(".lock"), "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            rec = self.read()
+            age = None if rec is None else time.time() - float(rec.get("beat", 0.0))
+            if (age is None and waited_s < lease_s) or (age is not None and age <= lease_s):
+                return False
+            client.release_concurrency_slots(names=[self.name], slots=1, occupancy_seconds=float(lease_s))
+            self.path.unlink(missing_ok=True)
+            # a fresh record keeps the other waiters from freeing the slot a second time before
+            # the one that acquires it writes its own
+            self.beat("reclaimed")
+        held = "no heartbeat record" if rec is None else \
+            f"pid {rec.get('pid')} on {rec.get('host')}, last heartbeat {age:.0f} s ago"
+        log.warning("concurrency slot %s: its holder stopped renewing it (%s; the lease is %g s); "
+                    "freed it, as Prefect's ephemeral server revokes no expired lease", self.name, held, lease_s)
+        return True
 
 
 # ---------------------------------------------------------------------------------------

@@ -226,6 +226,66 @@ def test_campaign_commands_use_the_running_oscd_server(tmp_path, monkeypatch):
     assert "PREFECT_API_URL" not in os.environ
 
 
+_SLOT_SCRIPT = """
+import sys, time
+from prefect import flow
+from prefect.client.orchestration import get_client
+from flows.ops import site_slot
+
+@flow
+def hold(mode: str, lease: float, timeout: float):
+    with site_slot("slot-site", timeout=timeout, lease_s=lease) as name:
+        print("HOLDING", name, flush=True)
+        if mode == "hang":
+            time.sleep(600)
+    with get_client(sync_client=True) as client:
+        print("ACTIVE", client.read_global_concurrency_limit_by_name(name).active_slots, flush=True)
+
+hold(sys.argv[1], float(sys.argv[2]), float(sys.argv[3]))
+"""
+
+
+def test_a_killed_rounds_site_slot_is_freed_on_the_ephemeral_server(tmp_path):
+    """Zero-setup Prefect (no `oscd server`): its ephemeral server revokes no expired lease and
+    forgets leases when its process ends, so a round killed while it held its site's slot (out
+    of memory, SIGKILL) used to leave the slot taken, and every later round of the site waited
+    for ever. A live holder still makes the next flow wait (and fail after its timeout); once
+    the holder is killed, the next flow frees the slot after the lease and runs."""
+    script = tmp_path / "hold.py"
+    script.write_text(_SLOT_SCRIPT)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
+    env.update(PREFECT_HOME=str(tmp_path / "home"), PYTHONPATH=str(REPO), PREFECT_SERVER_ANALYTICS_ENABLED="false",
+               DO_NOT_TRACK="1", PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS="240",
+               PREFECT_LOGGING_LEVEL="WARNING", OSCD_LOG_LEVEL="WARNING",
+               PREFECT_LOGGING_EXTRA_LOGGERS="flows")
+
+    def run(*args, timeout=300):
+        return subprocess.run([sys.executable, str(script), *args], cwd=REPO, env=env, capture_output=True,
+                              text=True, timeout=timeout)
+
+    out = tmp_path / "holder.out"
+    with open(out, "w") as fh:
+        holder = subprocess.Popen([sys.executable, str(script), "hang", "3", "60"], cwd=REPO, env=env, stdout=fh,
+                                  stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        _wait(lambda: "HOLDING" in out.read_text() or holder.poll() is not None, 300, "the holder to take the slot")
+        assert "HOLDING" in out.read_text(), out.read_text()[-3000:]
+        record = json.loads((tmp_path / "home" / "oscd-slots" / "oscd-site-slot-site.json").read_text())
+        assert record["pid"] == holder.pid
+        busy = run("quick", "3", "8")            # renewed every second: never freed, so the waiter gives up
+        assert busy.returncode != 0 and "is busy" in busy.stdout + busy.stderr, busy.stdout + busy.stderr
+        assert "HOLDING" not in busy.stdout
+    finally:
+        if holder.poll() is None:
+            os.killpg(holder.pid, signal.SIGKILL)    # the round and its ephemeral server, as the OOM killer would
+        holder.wait(60)
+    freed = run("quick", "3", "120")
+    text = freed.stdout + freed.stderr
+    assert freed.returncode == 0, text[-3000:]
+    assert "HOLDING" in freed.stdout and "stopped renewing" in text and f"pid {holder.pid}" in text
+    assert "ACTIVE 0" in freed.stdout          # freed once, taken, released: no slot left over or lost
+
+
 # ---------------------------------------------------------------------------------------
 # against the module's server
 # ---------------------------------------------------------------------------------------
