@@ -145,6 +145,10 @@ def test_set_option_errors_and_overrides(tmp_path, capsys):
                         capsys=capsys)
     assert_user_error(code, err, "mask_rule")
     assert not (tmp_path / "o").exists()
+    code, _, err = oscd("bench", "campaign", "--json", str(tmp_path / "c.json"), "--out", str(tmp_path / "camp"),
+                        "--set", "global_iterationz=450", capsys=capsys)
+    assert_user_error(code, err, "global_iterationz")
+    assert not (tmp_path / "camp").exists() and not (tmp_path / "c.json").exists()   # failed before any site
 
 
 @pytest.mark.parametrize("args, needle", [

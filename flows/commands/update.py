@@ -151,6 +151,8 @@ def register_campaign(bench_app: typer.Typer) -> None:
                                                                      "(flows.demo.DEMO_PRESETS): demo, tiny or dev"),
         update_preset: str = typer.Option("cpu", "--update-preset", help="scene update preset"),
         mode: str = typer.Option("both", "--mode", help="both | update | no-update: which campaigns to run"),
+        sets: Optional[list[str]] = typer.Option(None, "--set", help="the update's setting KEY=VALUE (repeatable), "
+                                                                     "e.g. --set global_iterations=450"),
     ) -> None:
         """A multi-round campaign with and without the scene update: per round F1 and stale-change rate."""
         import shutil
@@ -158,6 +160,11 @@ def register_campaign(bench_app: typer.Typer) -> None:
         from flows.commands.campaign import prefect_env
         from flows.demo import DEMO_PRESETS, run_rounds
         from oscd_core.synthetic import cached_site
+        from oscd_core.update import UpdateConfig
+
+        overrides = parse_assignments(sets)
+        apply_overrides(UpdateConfig.preset(update_preset), overrides)          # fails before any training
+        update_spec = {"preset": update_preset, **overrides} if overrides else update_preset
 
         modes = {"both": (("update", True), ("no_update", False)), "update": (("update", True),),
                  "no-update": (("no_update", False),)}
@@ -172,7 +179,8 @@ def register_campaign(bench_app: typer.Typer) -> None:
         site_dir = cached_site(preset, seed, rounds=rounds, cache_dir=out / "site")
         template = _survey_template(site_dir, out, site_id, p["train"])
         doc: dict = {"site": str(site_dir), "preset": preset, "seed": seed, "rounds": rounds,
-                     "settings": demo_preset, "update_preset": update_preset, "campaigns": {}}
+                     "settings": demo_preset, "update_preset": update_preset, "update_overrides": overrides,
+                     "campaigns": {}}
         for name, update in modes[mode]:
             store = out / name
             if store.exists():
@@ -180,7 +188,7 @@ def register_campaign(bench_app: typer.Typer) -> None:
             shutil.copytree(template, store, ignore=shutil.ignore_patterns(".locks", ".prefect"))
             typer.echo(f"campaign {name} ...", err=True)
             doc["campaigns"][name] = run_rounds(site_dir, store, site_id, p["change"], p["refine_steps"],
-                                                update=update, update_preset=update_preset,
+                                                update=update, update_preset=update_spec,
                                                 echo=lambda m: typer.echo(m, err=True))
             json_path.parent.mkdir(parents=True, exist_ok=True)
             json_path.write_text(json.dumps(doc, indent=1, default=float))
