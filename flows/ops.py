@@ -74,8 +74,9 @@ def site_slot(site_id: str, timeout: float | None = None, lease_s: float = 120.0
     (`oscd server`) then revokes it. Prefect's zero-setup ephemeral server runs no such
     service and forgets its leases when its process ends, so there a killed holder's slot
     would stay taken for good: the holder also keeps a heartbeat record in PREFECT_HOME
-    (`SlotRecord`), and a waiter that finds the record older than `lease_s`, or none after
-    waiting `lease_s`, frees the slot (one warning) and takes it. Outside a flow run, or when
+    (`SlotRecord`), and a waiter that finds the recorded process gone (or, from another
+    host, the record older than `lease_s`; or no record after waiting `lease_s`) frees the
+    slot (one warning) and takes it. Outside a flow run, or when
     the API refuses global concurrency limits, a no-op with a logged note (the site's file
     locks still hold).
 
@@ -186,25 +187,32 @@ class SlotRecord:
             self.path.unlink(missing_ok=True)
 
     def reclaim_if_dead(self, client, lease_s: float, waited_s: float) -> bool:
-        """Free the slot when its holder stopped renewing: its record is older than
-        `lease_s`, or there is none and this waiter has waited `lease_s`. Decided and done
-        under a file lock, so that of several waiters one frees it. True when freed."""
+        """Free the slot when its holder is gone: the recorded process no longer runs (a
+        record of this host, `storage.lock.pid_alive`), the record of another host is older
+        than `lease_s`, or there is none and this waiter has waited `lease_s`. Decided and
+        done under a file lock, so that of several waiters one frees it. True when freed."""
         import fcntl
+
+        from storage.lock import pid_alive
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
         with open(self.path.with_suffix(".lock"), "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
             rec = self.read()
-            age = None if rec is None else time.time() - float(rec.get("beat", 0.0))
-            if (age is None and waited_s < lease_s) or (age is not None and age <= lease_s):
+            if rec is None:
+                dead, held = waited_s >= lease_s, "no heartbeat record"
+            elif rec.get("host") == socket.gethostname():
+                dead = not pid_alive(int(rec.get("pid", -1)))
+                held = f"pid {rec.get('pid')} on {rec.get('host')} no longer runs"
+            else:
+                age = time.time() - float(rec.get("beat", 0.0))
+                dead, held = age > lease_s, f"pid {rec.get('pid')} on {rec.get('host')}, last heartbeat {age:.0f} s ago"
+            if not dead:
                 return False
             client.release_concurrency_slots(names=[self.name], slots=1, occupancy_seconds=float(lease_s))
-            self.path.unlink(missing_ok=True)
-            # a fresh record keeps the other waiters from freeing the slot a second time before
-            # the one that acquires it writes its own
+            # this waiter's own record keeps the others from freeing the slot a second time
+            # before the one that acquires it writes its own
             self.beat("reclaimed")
-        held = "no heartbeat record" if rec is None else \
-            f"pid {rec.get('pid')} on {rec.get('host')}, last heartbeat {age:.0f} s ago"
         log.warning("concurrency slot %s: its holder stopped renewing it (%s; the lease is %g s); "
                     "freed it, as Prefect's ephemeral server revokes no expired lease", self.name, held, lease_s)
         return True

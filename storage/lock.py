@@ -22,7 +22,7 @@ from oscd_core.errors import StoreError
 log = logging.getLogger(__name__)
 
 
-def _pid_alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
     """True when `pid` runs on this host (zombies count as dead)."""
     if pid <= 0:
         return False
@@ -82,7 +82,7 @@ class SiteLock:
             except BlockingIOError:
                 os.close(fd)
                 info = self.holder() or {}
-                if info and info.get("host") == socket.gethostname() and not _pid_alive(int(info.get("pid", -1))):
+                if info and info.get("host") == socket.gethostname() and not pid_alive(int(info.get("pid", -1))):
                     # The flock is held by a process that inherited the holder's descriptor
                     # (e.g. a forked child) although the recorded holder is dead.
                     raise StoreError(
@@ -100,7 +100,7 @@ class SiteLock:
                 continue
             previous = self.holder()
             if previous and previous.get("pid") and previous.get("host") == socket.gethostname() \
-                    and not _pid_alive(int(previous["pid"])):
+                    and not pid_alive(int(previous["pid"])):
                 log.warning("site %s: taking over the stale lock of dead process %s (owner %s)",
                             self.site, previous.get("pid"), previous.get("owner"))
             info = {"site": self.site, "pid": os.getpid(), "host": socket.gethostname(),

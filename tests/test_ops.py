@@ -250,7 +250,7 @@ def test_a_killed_rounds_site_slot_is_freed_on_the_ephemeral_server(tmp_path):
     forgets leases when its process ends, so a round killed while it held its site's slot (out
     of memory, SIGKILL) used to leave the slot taken, and every later round of the site waited
     for ever. A live holder still makes the next flow wait (and fail after its timeout); once
-    the holder is killed, the next flow frees the slot after the lease and runs."""
+    the holder is killed, the next flow sees its recorded process gone, frees the slot and runs."""
     script = tmp_path / "hold.py"
     script.write_text(_SLOT_SCRIPT)
     env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
@@ -272,7 +272,7 @@ def test_a_killed_rounds_site_slot_is_freed_on_the_ephemeral_server(tmp_path):
         assert "HOLDING" in out.read_text(), out.read_text()[-3000:]
         record = json.loads((tmp_path / "home" / "oscd-slots" / "oscd-site-slot-site.json").read_text())
         assert record["pid"] == holder.pid
-        busy = run("quick", "3", "8")            # renewed every second: never freed, so the waiter gives up
+        busy = run("quick", "3", "8")            # the holder runs: never freed, so the waiter gives up
         assert busy.returncode != 0 and "is busy" in busy.stdout + busy.stderr, busy.stdout + busy.stderr
         assert "HOLDING" not in busy.stdout
     finally:
