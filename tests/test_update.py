@@ -224,6 +224,13 @@ def test_benchmark_mean_has_the_documented_shape():
     assert set(mean) == {"reference", "scratch", "paper", "ours", "fading_db", "fading_db_all_unseen", "targets"}
     assert mean["ours"]["psnr"] == 2.0 and mean["ours"]["lpips"] == 1.0 and mean["fading_db"]["ours"] == 0.1
     assert mean["fading_db_all_unseen"]["ours"] == 0.5
+    # a `--variant` run: scored beside ours, with its own targets
+    scenes["a"]["variant"] = dict(row, psnr=2.0, seconds=0.5)
+    scenes["a"]["fading_db"]["variant"] = 0.3
+    mean = mean_update_scores(scenes)
+    assert mean["variant"]["psnr"] == 2.0 and mean["targets_variant"]["psnr_over_scratch"] == 0.0
+    assert mean["targets_variant"]["time_ratio"] == 2.0 and mean["targets_variant"]["fading_db"] == 0.3
+    assert mean["targets"]["psnr_over_scratch"] == 0.0 and mean["targets"]["fading_db"] == 0.1
 
 
 def test_the_benchmark_states_the_issue_targets():

@@ -5,7 +5,9 @@ The reference of each scene comes from `--reference-cache DIR/<scene>/reference.
 (default: `--cache`; the detect bench's cache, where `oscd bench detect --cache DIR`
 trains it once), read only; a scene without one gets it trained into `--cache` first.
 Method (b)'s from-scratch 3DGS is kept in `--cache DIR/<scene>/` by its settings' hash. `--set KEY=VALUE` (repeatable) overrides our update preset
-(e.g. `--set global_iterations=200 --set replay_weight=1.0`).
+(e.g. `--set global_iterations=200 --set replay_weight=1.0`). `--variant KEY=VALUE` (repeatable)
+adds a fifth method, "variant": our update with those overrides on top of `--set`, run in the
+same process on the same data, so a candidate default is compared with the default side by side.
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ def print_table(doc: dict) -> None:
     typer.echo(head)
     typer.echo("-" * len(head))
     for name, s in [*doc["scenes"].items(), ("mean", doc["mean"])]:
-        for m in ("reference", "scratch", "paper", "ours"):
+        for m in ("reference", "scratch", "paper", "ours", "variant"):
             if m not in s:
                 continue
             fading, every = (s.get(k, {}).get(m) for k in ("fading_db", "fading_db_all_unseen"))
@@ -56,8 +58,11 @@ def print_table(doc: dict) -> None:
                "masks ≥ −1.0, (b) s / (d) s ≥ 8, fading ≤ 0.1 dB")
     typer.echo(f"{'scene':<24}" + "".join(f"{k.replace('_over_', '−'):>22}" for k in t_keys))
     for name, s in [*doc["scenes"].items(), ("mean", doc["mean"])]:
-        t = s.get("targets") or {}
-        typer.echo(f"{name:<24}" + "".join(f"{'-':>22}" if t.get(k) is None else f"{t[k]:>22.3f}" for k in t_keys))
+        for key, label in (("targets", name), ("targets_variant", f"{name} (variant)")):
+            t = s.get(key)
+            if t is not None:
+                typer.echo(f"{label:<24}" + "".join(f"{'-':>22}" if t.get(k) is None else f"{t[k]:>22.3f}"
+                                                    for k in t_keys))
 
 
 def _reference(scene: Path, cache: Path, reference_cache: Path):
@@ -94,6 +99,9 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         train_preset: str = typer.Option("cpu", "--train-preset", help="3DGS preset of the from-scratch baseline"),
         sets: Optional[list[str]] = typer.Option(None, "--set", help="our update's setting KEY=VALUE (repeatable)"),
         no_lpips: bool = typer.Option(False, "--no-lpips", help="skip LPIPS (VGG on CPU is slow)"),
+        variant: Optional[list[str]] = typer.Option(None, "--variant",
+                                                    help="also run our update with KEY=VALUE on top of --set "
+                                                         "(repeatable): method 'variant'"),
     ) -> None:
         """Reference / from scratch / paper rules / ours on held-out frames: table + JSON."""
         from flows.commands.detect import suite_scenes
@@ -105,10 +113,13 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         if threads:
             torch.set_num_threads(threads)
         ours = apply_overrides(UpdateConfig.preset(preset), parse_assignments(sets))   # fails before any scene
+        methods = {"paper": "paper", "ours": ours}
+        if variant:
+            methods["variant"] = apply_overrides(ours, parse_assignments(variant, "--variant"))
         scenes = suite_scenes(scene, suite, limit)
         rows: dict[str, dict] = {}
         settings = {"preset": preset, "train_preset": train_preset, "overrides": parse_assignments(sets),
-                    "lpips": not no_lpips}
+                    "variant": parse_assignments(variant, "--variant"), "lpips": not no_lpips}
 
         def write() -> None:
             json_path.parent.mkdir(parents=True, exist_ok=True)
@@ -118,7 +129,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
         for sc in scenes:
             typer.echo(f"scene {sc.name} ...", err=True)
             ref = _reference(sc, cache, reference_cache or cache)
-            rows[sc.name] = benchmark_update_scene(sc, ref, train_preset, {"paper": "paper", "ours": ours},
+            rows[sc.name] = benchmark_update_scene(sc, ref, train_preset, methods,
                                                    with_lpips=not no_lpips, cache_dir=cache / sc.name,
                                                    progress=progress)
             write()

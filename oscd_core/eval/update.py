@@ -46,7 +46,7 @@ from .campaign import changes_hull
 
 log = logging.getLogger(__name__)
 
-METHODS = ("reference", "scratch", "paper", "ours")
+METHODS = ("reference", "scratch", "paper", "ours", "variant")   # "variant": ours with other settings, if asked
 METRICS = ("psnr", "ssim", "lpips", "psnr_changed", "psnr_unchanged", "gaussians", "seconds")
 _LPIPS_WARNED = False
 
@@ -195,6 +195,8 @@ def benchmark_update_scene(scene: str | Path, reference: Gaussians, train_preset
                 "n_unseen_pixels": int(sum(m.sum() for m in unseen_all)),
                 "masks": "gt" if masks is None else "given", "update": info})
     out["targets"] = update_targets(out)
+    if "variant" in out:
+        out["targets_variant"] = update_targets(out, "variant")
     return out
 
 
@@ -208,20 +210,21 @@ def round_changes(scene: str | Path) -> list[dict]:
     return [c for c in manifest.get("changes", []) if c.get("round", 1) == 1]
 
 
-def update_targets(scores: Mapping) -> dict:
+def update_targets(scores: Mapping, method: str = "ours") -> dict:
     """The issue's comparisons in one scene's (or the mean's) scores: (d) ours minus (b) scratch
     and (c) paper rules in held-out PSNR, (d) − (b) in LPIPS and in PSNR inside the change masks,
-    (b) seconds / (d) seconds, and (d)'s fading (None where a figure is missing)."""
-    def diff(method: str, key: str):
-        a, b = scores.get("ours", {}).get(key), scores.get(method, {}).get(key)
+    (b) seconds / (d) seconds, and (d)'s fading (None where a figure is missing). `method`: the
+    update scored as (d) ("variant" for the bench's `--variant`)."""
+    def diff(other: str, key: str):
+        a, b = scores.get(method, {}).get(key), scores.get(other, {}).get(key)
         return None if a is None or b is None else round(a - b, 3)
 
-    ours_s, scratch_s = scores.get("ours", {}).get("seconds"), scores.get("scratch", {}).get("seconds")
+    ours_s, scratch_s = scores.get(method, {}).get("seconds"), scores.get("scratch", {}).get("seconds")
     return {"psnr_over_scratch": diff("scratch", "psnr"), "psnr_over_paper": diff("paper", "psnr"),
             "lpips_over_scratch": diff("scratch", "lpips"),
             "psnr_changed_over_scratch": diff("scratch", "psnr_changed"),
             "time_ratio": round(scratch_s / ours_s, 2) if ours_s and scratch_s is not None else None,
-            "fading_db": scores.get("fading_db", {}).get("ours")}
+            "fading_db": scores.get("fading_db", {}).get(method)}
 
 
 def mean_update_scores(scenes: Mapping[str, dict]) -> dict:
@@ -233,6 +236,8 @@ def mean_update_scores(scenes: Mapping[str, dict]) -> dict:
         fading_methods = {k for s in scenes.values() for k in s.get(key, {})}
         mean[key] = {m: _mean(s.get(key, {}).get(m) for s in scenes.values()) for m in sorted(fading_methods)}
     mean["targets"] = update_targets(mean)
+    if "variant" in mean:
+        mean["targets_variant"] = update_targets(mean, "variant")
     return mean
 
 
