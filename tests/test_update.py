@@ -315,6 +315,39 @@ def test_colour_fit_leaves_unseen_gaussians_exactly_as_they_were():
     assert fit.delta[moved].mean() < 0                  # the targets are darker
 
 
+def test_colour_fit_anchors_hold_the_colours_that_render_them():
+    """Anchors (a survey view's pixels the round never saw) hold the colours that render them:
+    with a heavy anchor weight the relit fit changes the anchored half of that view far less
+    than without anchors, and the other half of the view still follows the light."""
+    from oscd_core.update.appearance import fit_colors
+
+    g, cams, targets = relit_ground(3, 4, 0.8, 0.05)
+    round_cams, round_targets, survey = cams[:3], targets[:3], cams[3]
+    keep = [np.ones((c.height, c.width), bool) for c in round_cams]
+    anchored = np.zeros((survey.height, survey.width), bool)
+    anchored[:, : survey.width // 2] = True
+    rows = torch.ones(len(g), dtype=torch.bool)
+
+    def change_at_survey(fit):
+        with torch.no_grad():
+            a = rasterize(g, survey, backend="numba").color
+            b = rasterize(fit.gaussians, survey, backend="numba").color
+        d = (a - b).abs().mean(-1).numpy()
+        return d[anchored].mean(), d[~anchored].mean()
+
+    free = fit_colors(g, rows, round_targets, round_cams, keep, iterations=60)
+    held = fit_colors(g, rows, round_targets, round_cams, keep, iterations=60,
+                      anchors=[(survey, anchored)], anchor_weight=100.0)
+    off = fit_colors(g, rows, round_targets, round_cams, keep, iterations=60,
+                     anchors=[(survey, anchored)], anchor_weight=0.0)
+    assert torch.equal(off.delta, free.delta)                    # weight 0: no anchor term
+    (free_in, free_out), (held_in, held_out) = change_at_survey(free), change_at_survey(held)
+    assert free_in > 0.02 and held_in < 0.3 * free_in
+    assert held_out > 0.5 * free_out
+    for name in GEOMETRY:
+        assert torch.equal(getattr(held.gaussians, name), getattr(g, name)), name
+
+
 def test_schedule_budgets_steps_per_training_frame_up_to_the_caps():
     cpu = UpdateConfig.preset("cpu")
     few, many = cpu.schedule(5), cpu.schedule(40)

@@ -6,9 +6,13 @@ A round's lighting (moved light, exposure, white balance, gamma) changes the col
 not the surfaces, so the kept Gaussians' DC colour offsets δ solve one regularised
 linear least-squares problem over all training frames, outside the changed pixels:
 
-    min_δ  Σ_views ‖W_view δ − (I_view − R_view)‖² + λ ‖δ‖²
+    min_δ  Σ_views ‖W_view δ − (I_view − R_view)‖² + β Σ_anchors ‖W_anchor δ‖² + λ ‖δ‖²
 
-by Jacobi-preconditioned conjugate gradients on the normal equations (per channel,
+The anchors (optional) are the survey's views at the pixels no frame of the round sees
+(`unseen.unseen_pixels`): there the reference is the site as the survey left it, so a
+colour change that shows there is fading, and β weighs it against the round's evidence
+(a Gaussian the round sees well carries almost nothing of those pixels, by their definition).
+Solved by Jacobi-preconditioned conjugate gradients on the normal equations (per channel,
 float64). A Gaussian that no training pixel sees has a zero right-hand side, so its
 δ is exactly 0: nothing the round did not see can fade. The higher SH bands (view
 dependence) stay as they are; the clamp of colours at 0 is ignored (it is exact while
@@ -44,11 +48,12 @@ class ColorFit:
     relative_residual: float
 
 
-def _system(g: Gaussians, cols: torch.Tensor, targets: Sequence[torch.Tensor], cameras: Sequence[Camera],
-            keep: Sequence[np.ndarray], min_weight: float, min_alpha: float):
+def _system(g: Gaussians, cols: torch.Tensor, targets: Sequence[torch.Tensor | None], cameras: Sequence[Camera],
+            keep: Sequence[np.ndarray], min_weight: float, min_alpha: float, scale: float = 1.0):
     """Per view W (kept pixels × adapted Gaussians, CSR float64), its transpose and the
     residual I − R at the kept pixels (those of `keep` whose render has alpha ≥ min_alpha).
-    One rasterisation per view: its blending weights give the render, its alpha and W."""
+    One rasterisation per view: its blending weights give the render, its alpha and W.
+    A target None means the render itself (residual 0: an anchor); `scale` multiplies W."""
     col_of = torch.full((len(g),), -1, dtype=torch.int64)
     col_of[cols] = torch.arange(len(cols))
     ones = torch.ones(len(g), 1, dtype=g.means.dtype)
@@ -66,7 +71,7 @@ def _system(g: Gaussians, cols: torch.Tensor, targets: Sequence[torch.Tensor], c
             rows_px = torch.nonzero(kp).squeeze(1)
             row_of = torch.full((kp.numel(),), -1, dtype=torch.int64)
             row_of[rows_px] = torch.arange(len(rows_px))
-            r, cc, w = row_of[bw.pixel[use]], c[use], bw.weight[use].double()
+            r, cc, w = row_of[bw.pixel[use]], c[use], bw.weight[use].double() * scale
             # the triples come sorted by pixel, a Gaussian at most once per pixel: CSR rows as
             # they are, the transpose by a stable sort of the columns
             n_r, n_c = len(rows_px), len(cols)
@@ -78,14 +83,16 @@ def _system(g: Gaussians, cols: torch.Tensor, targets: Sequence[torch.Tensor], c
             warnings.filterwarnings("ignore", message="Sparse (CSR tensor support|invariant checks)")
             W = torch.sparse_csr_tensor(crow, cc, w, (n_r, n_c))
             WT = torch.sparse_csr_tensor(crow_t, r[ot], w[ot], (n_c, n_r))
-            residual = target.reshape(-1, 3).double()[rows_px] - rgba[rows_px, :3]
+            residual = (torch.zeros(len(rows_px), 3, dtype=torch.float64) if target is None
+                        else target.reshape(-1, 3).double()[rows_px] - rgba[rows_px, :3])
             mats.append((W, WT, residual))
     return mats
 
 
 def fit_colors(g: Gaussians, rows: torch.Tensor, targets: Sequence[torch.Tensor], cameras: Sequence[Camera],
                keep: Sequence[np.ndarray], prior: float = 0.3, iterations: int = 40, min_weight: float = 1e-3,
-               min_alpha: float = 0.5, tolerance: float = 1e-4) -> ColorFit:
+               min_alpha: float = 0.5, tolerance: float = 1e-4,
+               anchors: Sequence[tuple[Camera, np.ndarray]] = (), anchor_weight: float = 0.0) -> ColorFit:
     """Adapt the DC colour of `rows` (N bool) to `targets` (H×W×3 in [0, 1]) at the
     `keep` pixels (H×W bool per view, e.g. outside the dilated changes).
 
@@ -93,7 +100,9 @@ def fit_colors(g: Gaussians, rows: torch.Tensor, targets: Sequence[torch.Tensor]
     less than the least-squares fit would; iterations: CG steps at most (stops early at
     `tolerance` relative residual); min_weight: blending weights below it are ignored;
     min_alpha: pixels the scene covers less than this are left out (nothing there to
-    recolour: uncovered background, the frame's border beyond the survey)."""
+    recolour: uncovered background, the frame's border beyond the survey); anchors: (survey
+    camera, H×W bool pixels the round never saw) whose render should not change, weighed by
+    `anchor_weight` (β; 0: none)."""
     cols = torch.nonzero(rows.bool()).squeeze(1)
     zero = torch.zeros(len(g), 3)
     if len(cols) == 0 or iterations <= 0:
@@ -101,6 +110,10 @@ def fit_colors(g: Gaussians, rows: torch.Tensor, targets: Sequence[torch.Tensor]
     mats = _system(g, cols, targets, cameras, keep, min_weight, min_alpha)
     if not mats:
         return ColorFit(g, zero, 0, 0.0)
+    anchors = [(c, m) for c, m in anchors if m.any()]
+    if anchor_weight > 0 and anchors:
+        mats += _system(g, cols, [None] * len(anchors), [c for c, _ in anchors], [m for _, m in anchors],
+                        min_weight, 0.0, float(anchor_weight) ** 0.5)
     n = len(cols)
     diag = torch.full((n,), float(prior), dtype=torch.float64)
     b = torch.zeros(n, 3, dtype=torch.float64)

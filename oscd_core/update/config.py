@@ -113,6 +113,10 @@ class UpdateConfig(BaseModel):
                                                        "the rest of the update (appearance.fit_colors; 0: none)")
     color_fit_prior: float = Field(0.3, description="colour least squares: λ, in pixels of full weight (a Gaussian "
                                                     "seen by fewer moves less than the fit would)")
+    color_fit_anchor_weight: float = Field(1.0, ge=0.0, description="colour least squares: β, the weight of the "
+                                           "survey views' pixels that no frame of the round sees, held at the "
+                                           "reference's render (appearance.fit_colors; needs the reference "
+                                           "cameras; 0: off)")
     lr_exposure: float = Field(1e-3, description="learning rate of the per-image gain + bias")
     lr_round_lighting: float = Field(1e-2, description="learning rate of the round's (and replay's) gain + bias")
     replay_every: int = Field(4, description="every k-th global step also replays a reference view (0: no replay)")

@@ -1,10 +1,11 @@
 """`update_scene`: the change-guided scene update R_ref → R_inf (METHOD.md §5), one entry.
 
-masks (dilate / erode) → the reference's colours fitted to the round's lighting → seed
-points of the new geometry (changes and parts the reference does not cover) → selective
-reconstruction of the new Gaussians → removal of reference Gaussians whose surface is
-gone → merge → restricted global optimisation → new Gaussians that cover, from the survey's
-views, what the round never saw are dropped. Returns the updated Gaussians and a record of what
+masks (dilate / erode) → the reference's colours fitted to the round's lighting (held where
+only the survey's views see them) → seed points of the new geometry (changes and parts the
+reference does not cover) → selective reconstruction of the new Gaussians → removal of
+reference Gaussians whose surface is gone → merge → restricted global optimisation → new
+Gaussians that cover, from the survey's views, what the round never saw are dropped. Returns
+the updated Gaussians and a record of what
 happened (ids removed / added / colour-adapted, seconds per step).
 """
 
@@ -121,12 +122,24 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
                             np.zeros(0, np.int64), nid, {**t, "total": time.perf_counter() - t0},
                             {"changed_pixels": 0})
 
-    # 1b. the round's lighting: the reference's colours fitted to the frames outside the changes
+    # the survey's views at the working size, and their pixels that no frame of the round sees
+    # (anchors of the colour fit, step 6's evidence)
     t1 = time.perf_counter()
     source = reference
-    if cfg.adapt_color and cfg.color_fit_iterations > 0:
+    work = [c.scaled(min(1.0, cfg.max_side / max(c.width, c.height))) for c in reference_cameras or ()]
+    fit = cfg.adapt_color and cfg.color_fit_iterations > 0
+    unseen = None
+    if work and (cfg.unseen_max_weight > 0 or (fit and cfg.color_fit_anchor_weight > 0)):
+        unseen = unseen_pixels(source, cams, work)
+    t["unseen"] = time.perf_counter() - t1
+
+    # 1b. the round's lighting: the reference's colours fitted to the frames outside the changes
+    t1 = time.perf_counter()
+    if fit:
+        anchors = list(zip(work, unseen)) if unseen is not None and cfg.color_fit_anchor_weight > 0 else []
         reference = fit_colors(reference, torch.ones(len(reference), dtype=torch.bool), images, cams,
-                               [~m for m in dil], cfg.color_fit_prior, cfg.color_fit_iterations).gaussians
+                               [~m for m in dil], cfg.color_fit_prior, cfg.color_fit_iterations,
+                               anchors=anchors, anchor_weight=cfg.color_fit_anchor_weight).gaussians
     t["colors"] = time.perf_counter() - t1
 
     # 2. seed points of the new geometry
@@ -173,7 +186,6 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
     active = changed_region(merged, cams, dil, cfg.active_min_weight)
     active[len(kept):] = True
     replay = []
-    work = [c.scaled(min(1.0, cfg.max_side / max(c.width, c.height))) for c in reference_cameras or ()]
     if cfg.replay_every > 0 and work:
         changed_ref = removed.clone()
         changed_ref[~removed] = active[:len(kept)]
@@ -187,8 +199,7 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
     # 6. new Gaussians that cover, from the survey's views, what no frame of the round saw
     t1 = time.perf_counter()
     n_unsupported = 0
-    if cfg.unseen_max_weight > 0 and work:
-        unseen = unseen_pixels(source, cams, work)
+    if cfg.unseen_max_weight > 0 and unseen is not None:
         on_cpu = result.detach().to("cpu")
         new_rows = ~torch.isin(on_cpu.ids, source.ids.cpu())
         drop = unsupported_new(on_cpu, new_rows, work, unseen, cfg.unseen_max_weight)
@@ -196,11 +207,12 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
         if n_unsupported:
             result = result.select((~drop).to(result.device))
             log.info("update: %d new Gaussians dropped: they cover survey pixels the round never saw", n_unsupported)
-    t["unseen"] = time.perf_counter() - t1
+    t["unseen"] += time.perf_counter() - t1
     t["total"] = time.perf_counter() - t0
 
     removed_ids, added_ids, adapted_ids, reshaped_ids = _id_diff(source, result)
     info = {"changed_pixels": n_changed, "uncovered_pixels": int(sum(u.sum() for u in uncovered)),
+            "unseen_survey_pixels": 0 if unseen is None else int(sum(u.sum() for u in unseen)),
             "seed_points": dict(seeds.source), "new_after_selective": len(new),
             "removed_by_rule": int(removed.sum()), "active": int(active.sum()), "replay_views": len(replay),
             "unsupported_new": n_unsupported,
