@@ -5,8 +5,8 @@ only the survey's views see them) → seed points of the new geometry (changes a
 reference does not cover) → selective reconstruction of the new Gaussians → removal of
 reference Gaussians whose surface is gone → merge → restricted global optimisation → new
 Gaussians that cover, from the survey's views, what the round never saw are dropped. Returns
-the updated Gaussians and a record of what
-happened (ids removed / added / colour-adapted, seconds per step).
+the updated Gaussians and a record of what happened (ids removed / added / colour-adapted,
+seconds per step).
 """
 
 from __future__ import annotations
