@@ -1,4 +1,5 @@
-"""(d) default alone on one dev scene from the cached reference PLY (no (b), no (c) before it)."""
+"""(d) default alone on one dev scene from the cached reference PLY (no (b), no (c) before it);
+`no-anchor`: also without the colour fit's anchors; `caps`: also with 900 + 450 step caps."""
 import json, sys
 from pathlib import Path
 import torch
@@ -14,6 +15,9 @@ EU._scratch = lambda frames, model, tcfg, cache_dir, progress: (ref, 0.0)
 methods = {"ours": UpdateConfig.preset("cpu")}
 if len(sys.argv) > 2 and sys.argv[2] == "paper-first":
     methods = {"paper": "paper", **methods}
+if len(sys.argv) > 2 and sys.argv[2] == "caps":
+    methods = {"ours": UpdateConfig.preset("cpu"),
+               "variant": UpdateConfig.preset("cpu", selective_iterations=900, global_iterations=450)}
 if len(sys.argv) > 2 and sys.argv[2] == "no-anchor":
     methods = {"ours": UpdateConfig.preset("cpu", color_fit_anchor_weight=0.0), "variant": UpdateConfig.preset("cpu")}
 r = EU.benchmark_update_scene(sc, ref, "cpu", methods, with_lpips=False, cache_dir=None)
