@@ -39,13 +39,15 @@ def _fmt(v, key: str) -> str:
 
 def print_table(doc: dict) -> None:
     """Per scene and mean: one row per method, plus the fading check."""
+    from oscd_core.eval.update import METHODS
+
     head = f"{'scene':<24}{'method':<11}" + "".join(f"{c:>10}" for c in ("psnr", "ssim", "lpips", "psnr_in",
                                                                        "psnr_out", "gaussians", "seconds"))
     head += f"{'fading dB':>10}{'(all)':>8}"
     typer.echo(head)
     typer.echo("-" * len(head))
     for name, s in [*doc["scenes"].items(), ("mean", doc["mean"])]:
-        for m in ("reference", "scratch", "paper", "ours", "variant"):
+        for m in METHODS:
             if m not in s:
                 continue
             fading, every = (s.get(k, {}).get(m) for k in ("fading_db", "fading_db_all_unseen"))
@@ -112,14 +114,15 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
 
         if threads:
             torch.set_num_threads(threads)
-        ours = apply_overrides(UpdateConfig.preset(preset), parse_assignments(sets))   # fails before any scene
+        overrides, variant_overrides = parse_assignments(sets), parse_assignments(variant, "--variant")
+        ours = apply_overrides(UpdateConfig.preset(preset), overrides)   # fails before any scene
         methods = {"paper": "paper", "ours": ours}
-        if variant:
-            methods["variant"] = apply_overrides(ours, parse_assignments(variant, "--variant"))
+        if variant_overrides:
+            methods["variant"] = apply_overrides(ours, variant_overrides)
         scenes = suite_scenes(scene, suite, limit)
         rows: dict[str, dict] = {}
-        settings = {"preset": preset, "train_preset": train_preset, "overrides": parse_assignments(sets),
-                    "variant": parse_assignments(variant, "--variant"), "lpips": not no_lpips}
+        settings = {"preset": preset, "train_preset": train_preset, "overrides": overrides,
+                    "variant": variant_overrides, "lpips": not no_lpips}
 
         def write() -> None:
             json_path.parent.mkdir(parents=True, exist_ok=True)
