@@ -67,8 +67,8 @@ def run_rounds(site_dir: Path, store: Path, site_id: str, change, refine_steps: 
     rounds' changes only, `oscd_core.eval.campaign`), the update's held-out PSNR and
     counts, seconds, and the store's growth (MiB on disk)."""
     from flows import campaign
-    from oscd_core.eval.campaign import (added_regions, round_errors, stale_change_rate, stale_change_rate_by_kind,
-                                         stale_regions)
+    from oscd_core.eval.campaign import (added_regions, far_from_changes, round_errors, stale_change_rate,
+                                         stale_change_rate_by_kind, stale_regions)
     from oscd_core.io import load_gt_masks
     from oscd_core.synthetic import load_manifest
     from storage import CampaignStore
@@ -89,14 +89,16 @@ def run_rounds(site_dir: Path, store: Path, site_id: str, change, refine_steps: 
         masks = {n: site.masks(k, j, "refined") for j, n in enumerate(names)}
         upd = res.get("update") or {}
         stale = stale_regions(site_dir, k)
+        gt = load_gt_masks(site_dir / r["gt_mask_dir"])
         # round k's errors, also on the pixels that Gaussians earlier updates added render
         added = added_regions(site_dir, k, site.reference_splat(round=k - 1), site.reference_splat(round=0).ids) \
             if k > 1 and update else None
         row = {"round": k, "f1": res.get("f1"), "miou": res.get("miou"), "f1_online": res.get("f1_online"),
                "miou_online": res.get("miou_online"), "frames": res["frames"], "localised": res["localised"],
                "stale_rate": stale_change_rate(masks, stale),
+               "stale_far_rate": stale_change_rate(masks, far_from_changes(stale, gt)),
                "stale_by_kind": stale_change_rate_by_kind(masks, site_dir, k),
-               "errors": round_errors(masks, load_gt_masks(site_dir / r["gt_mask_dir"]), stale, added),
+               "errors": round_errors(masks, gt, stale, added),
                "update_psnr": upd.get("psnr_heldout"), "update_psnr_before": upd.get("psnr_heldout_before"),
                "update_s": upd.get("seconds"), "removed": upd.get("removed"), "added": upd.get("added"),
                "adapted": upd.get("adapted"), "store_growth_mib": round((site.disk_bytes() - size0) / 2 ** 20, 3),
@@ -106,7 +108,8 @@ def run_rounds(site_dir: Path, store: Path, site_id: str, change, refine_steps: 
                  f"{_f(row['update_psnr_before'], '.2f')}), +{row['added']} −{row['removed']} Gaussians, "
                  f"{row['update_s']:.0f} s" if upd else "")
         echo(f"{prefix}    round {k}: F1 {_f(row['f1'])} (online {_f(row['f1_online'])}), mIoU {_f(row['miou'])}, "
-             f"stale {100 * row['stale_rate']:.2f} %, {row['localised']}/{row['frames']} localised{extra}; "
+             f"stale {100 * row['stale_rate']:.2f} % ({100 * row['stale_far_rate']:.2f} % far from its own changes), "
+             f"{row['localised']}/{row['frames']} localised{extra}; "
              f"{row['seconds']:.0f} s, store +{row['store_growth_mib']:.2f} MiB")
     return rows
 

@@ -232,6 +232,7 @@ def test_update_stage_commits_the_splat_round_2_reads_it_and_stops_reflagging_ro
     assert s1.stages == ["detect", "refine", "update"]
     upd = s1.metrics["update"]
     assert upd["added"] > 0 and upd["psnr_heldout"] is not None and upd["heldout"]
+    assert upd["train_frames"] == s1.localised - 1                  # one frame held out, the rest train it
     assert s1.splat is not None and s1.splat.added == upd["added"] and s1.splat.removed == upd["removed"]
     ref0, ref1 = site.reference_splat(round=0), site.reference_splat(round=1)
     assert len(ref1) == upd["gaussians"] and not np.array_equal(ref0.ids.numpy(), ref1.ids.numpy())
@@ -333,6 +334,28 @@ def test_round_errors_pool_the_frames_and_split_the_false_positives():
     assert e["fp_rate"] == pytest.approx(8 / 32) and e["fp_stale"] == pytest.approx(2 / 32)
     assert e["fp_added"] == pytest.approx(4 / 32) and e["added_area"] == pytest.approx(16 / 32)
     assert round_errors(masks, gt)["fp_stale"] is None
+
+
+def test_the_update_holds_out_one_frame():
+    from tasks.update import heldout_indices
+
+    assert heldout_indices(25) == [4] and heldout_indices(3) == [2]
+    assert heldout_indices(1) == [] and heldout_indices(25, -1) == []
+
+
+def test_far_stale_regions_leave_out_the_ring_around_the_rounds_own_changes():
+    from oscd_core.eval.campaign import far_from_changes, stale_change_rate
+
+    gt = {"a": np.zeros((64, 64), bool), "b": np.zeros((64, 64), bool)}
+    gt["a"][30:34, 30:34] = True                                  # one change of round k in frame a
+    stale = {n: np.ones((64, 64), bool) & ~g for n, g in gt.items()}
+    far = far_from_changes(stale, gt)                             # 2 px at 64: 1/32 of the longer side
+    yy, xx = np.mgrid[:64, :64]
+    dist = np.hypot(np.clip(np.maximum(30 - yy, yy - 33), 0, None), np.clip(np.maximum(30 - xx, xx - 33), 0, None))
+    assert not (far["a"] & (dist <= 2)).any()                     # within 2 px of the change: left out
+    assert (far["a"] == (dist > 2.5)).mean() > 0.99               # the rest kept (cv2's L2 is approximate)
+    assert np.array_equal(far["b"], stale["b"])                   # no change of its own: all kept
+    assert stale_change_rate(stale, far) < stale_change_rate(stale, stale)
 
 
 def test_stale_rate_by_kind_splits_the_earlier_rounds_changes():

@@ -206,7 +206,7 @@ def register_campaign(bench_app: typer.Typer) -> None:
                                                 echo=lambda m: typer.echo(m, err=True))
             json_path.parent.mkdir(parents=True, exist_ok=True)
             json_path.write_text(json.dumps(doc, indent=1, default=float))
-        typer.echo(f"{'campaign':<10}{'round':>6}{'F1':>8}{'prec':>7}{'recall':>7}{'stale %':>9}{'FP on added %':>15}"
+        typer.echo(f"{'campaign':<10}{'round':>6}{'F1':>8}{'prec':>7}{'recall':>7}{'stale %':>9}{'far %':>7}{'FP on added %':>15}"
                    f"{'upd PSNR':>10}{'upd s':>8}{'+MiB':>8}")
         fmt = lambda v, spec: "-" if v is None else f"{v:{spec}}"  # noqa: E731
         for name, rows in doc["campaigns"].items():
@@ -214,5 +214,6 @@ def register_campaign(bench_app: typer.Typer) -> None:
                 e = r.get("errors") or {}
                 added = "-" if e.get("fp_added") is None else f"{100 * e['fp_added']:.2f}"
                 typer.echo(f"{name:<10}{r['round']:>6}{fmt(r['f1'], '.3f'):>8}{fmt(e.get('precision'), '.3f'):>7}"
-                           f"{fmt(e.get('recall'), '.3f'):>7}{100 * r['stale_rate']:>9.2f}{added:>15}"
+                           f"{fmt(e.get('recall'), '.3f'):>7}{100 * r['stale_rate']:>9.2f}"
+                           f"{100 * r['stale_far_rate']:>7.2f}{added:>15}"
                            f"{fmt(r['update_psnr'], '.2f'):>10}{fmt(r['update_s'], '.0f'):>8}{r['store_growth_mib']:>8.2f}")

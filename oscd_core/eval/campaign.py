@@ -9,7 +9,11 @@ rounds again: the *stale-change rate* of round k is the share of its frames' pix
 are flagged and lie on an earlier round's change only. Where an earlier change is seen
 is approximated by the image hulls of its 3D boxes (before and after the change, from
 the site's manifest) projected into round k's GT cameras, minus round k's own GT mask
-(an over-estimate of the region near an occluder: a conservative rate).
+(an over-estimate of the region near an occluder: a conservative rate). Where an earlier
+change lies next to one of round k's own, a flag there is as likely the halo of the new
+change as the old one flagged again: `far_from_changes` keeps the stale pixels farther than
+`NEAR_SHARE` of the image's longer side (10 px at 320) from round k's GT changes, the
+*far* stale rate.
 """
 
 from __future__ import annotations
@@ -93,6 +97,24 @@ def stale_regions_by_kind(site: str | Path, k: int, kinds: list[str | None] | No
             if g is not None:
                 m &= ~g
             out[kind][stem] = m
+    return out
+
+
+NEAR_SHARE = 1.0 / 32
+
+
+def far_from_changes(regions: Mapping[str, np.ndarray], gt: Mapping[str, np.ndarray],
+                     near_share: float = NEAR_SHARE) -> dict[str, np.ndarray]:
+    """Per frame: the pixels of `regions` farther than `near_share` × the longer image side
+    from the frame's own GT change (`gt`, by stem; a frame without GT keeps its region)."""
+    out = {}
+    for name, region in regions.items():
+        g = _fit(gt.get(name), region.shape) if gt.get(name) is not None else np.zeros(region.shape, bool)
+        if not g.any():
+            out[name] = region
+            continue
+        dist = cv2.distanceTransform((~g).astype(np.uint8), cv2.DIST_L2, 5)
+        out[name] = region & (dist > near_share * max(region.shape))
     return out
 
 
