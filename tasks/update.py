@@ -57,7 +57,8 @@ class RoundUpdate:
         return {"removed": self.removed, "added": self.added, "adapted": self.adapted, "reshaped": self.reshaped,
                 "gaussians": len(self.gaussians), "next_id": self.next_id, "heldout": self.heldout,
                 "psnr_heldout": self.psnr_heldout, "psnr_heldout_before": self.psnr_heldout_before,
-                "seconds": self.seconds.get("total"), "rule": self.info.get("rule")}
+                "seconds": self.seconds.get("total"), "rule": self.info.get("rule"),
+                "train_frames": self.info.get("train_frames")}
 
 
 def update_config(spec: str | Mapping) -> UpdateConfig:
@@ -68,13 +69,19 @@ def update_config(spec: str | Mapping) -> UpdateConfig:
     return apply_overrides(UpdateConfig.preset(spec.pop("preset", "cpu")), spec)
 
 
-def heldout_indices(n: int, every: int) -> list[int]:
-    """Frames held out of the update: every `every`-th (4, 9, …), or the last one when
-    there are fewer than `every` frames; none when `every` is 0 or there is one frame."""
-    if every <= 0 or n < 2:
+#: the localised frame (0-based) a round's update holds out, for the PSNR in the history and the
+#: report's picture: one frame only, so the update learns from every other frame of the round
+#: (holding out every 5th left 20 frames of 25; with 24 the 3-round dev campaign's round 3 rose
+#: from 0.529 to 0.547 F1, README "Scene update", session 15)
+HELDOUT_POSITION = 4
+
+
+def heldout_indices(n: int, position: int = HELDOUT_POSITION) -> list[int]:
+    """The frame held out of the update: the `position`-th of `n` (the last one in a shorter
+    round); none when `position` is negative or there is one frame."""
+    if position < 0 or n < 2:
         return []
-    held = list(range(every - 1, n, every))
-    return held or [n - 1]
+    return [min(position, n - 1)]
 
 
 def frame_cameras(frames: Mapping[str, np.ndarray]) -> list[Camera | None]:
@@ -112,7 +119,8 @@ def reference_cameras(site, snapshot: str) -> list[Camera]:
 
 
 def update_round(site, round: int, snapshot: str, refined: Mapping[str, np.ndarray], source: FrameSource,
-                 config: str | Mapping = "cpu", holdout_every: int = 5, progress: bool = False) -> RoundUpdate:
+                 config: str | Mapping = "cpu", heldout_position: int = HELDOUT_POSITION,
+                 progress: bool = False) -> RoundUpdate:
     """The change-guided update of the site's splat at `snapshot` (the site as round-1
     left it) with round `round`'s localised frames and refined masks. Writes nothing."""
     cfg = update_config(config)
@@ -126,7 +134,7 @@ def update_round(site, round: int, snapshot: str, refined: Mapping[str, np.ndarr
     ref_view = site.view(snapshot=snapshot)
     reference = ref_view.reference_splat()
     next_id = max(int(ref_view.info().attrs.get(NEXT_ID_ATTR, 0)), reference.next_id())
-    held = [usable[j] for j in heldout_indices(len(usable), holdout_every)]
+    held = [usable[j] for j in heldout_indices(len(usable), heldout_position)]
     train = [i for i in usable if i not in held]
     images = {i: read_image(_frame_path(source.folder, names[i])) for i in usable}
     t0 = time.perf_counter()
