@@ -4,9 +4,11 @@ from pathlib import Path
 from oscd_core.eval.campaign import far_from_changes, stale_change_rate, stale_regions
 from oscd_core.io import load_gt_masks
 from storage.store import CampaignStore
-site_dir = Path("/work/cache/camp/site/bench_indoor_ff_s11_r3")
+import os
+site_dir = Path(os.environ.get("SITE_DIR", "/work/cache/camp/site/bench_indoor_ff_s11_r3"))
+root = Path(os.environ.get("CAMP_ROOT", "/work/cache/camp"))
 for name in sys.argv[1:]:
-    site = CampaignStore(Path("/work/cache/camp") / name).site("bench-site")
+    site = CampaignStore(root / name).site("bench-site")
     out = []
     for k in (2, 3):
         v = site.at(k); names = [str(n) for n in v.frames(k)["names"]]
