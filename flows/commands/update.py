@@ -206,8 +206,8 @@ def register_campaign(bench_app: typer.Typer) -> None:
                                                 echo=lambda m: typer.echo(m, err=True))
             json_path.parent.mkdir(parents=True, exist_ok=True)
             json_path.write_text(json.dumps(doc, indent=1, default=float))
-        typer.echo(f"{'campaign':<10}{'round':>6}{'F1':>8}{'prec':>7}{'recall':>7}{'stale %':>9}{'far %':>7}{'FP on added %':>15}"
-                   f"{'upd PSNR':>10}{'upd s':>8}{'+MiB':>8}")
+        typer.echo(f"{'campaign':<10}{'round':>6}{'F1':>8}{'prec':>7}{'recall':>7}{'stale %':>9}{'far %':>7}"
+                   f"{'FP on added %':>15}{'upd PSNR':>10}{'upd s':>8}{'+MiB':>8}")
         fmt = lambda v, spec: "-" if v is None else f"{v:{spec}}"  # noqa: E731
         for name, rows in doc["campaigns"].items():
             for r in rows:

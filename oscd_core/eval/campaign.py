@@ -109,7 +109,7 @@ def far_from_changes(regions: Mapping[str, np.ndarray], gt: Mapping[str, np.ndar
     from the frame's own GT change (`gt`, by stem; a frame without GT keeps its region)."""
     out = {}
     for name, region in regions.items():
-        g = _fit(gt.get(name), region.shape) if gt.get(name) is not None else np.zeros(region.shape, bool)
+        g = _fit(gt.get(name), region.shape)
         if not g.any():
             out[name] = region
             continue
