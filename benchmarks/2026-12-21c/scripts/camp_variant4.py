@@ -2,7 +2,8 @@
 camp_variant4.py OUT NAME '{update overrides}' ['{detection overrides}'].
 Env: CAMP_PRESET / CAMP_SEED (default bench_indoor_ff 11), OLD_HOLDOUT=1 (session 14's rule: every
 5th frame held out of the update), HOLD_ONE=1 (one frame held out; the rule in tasks.update since
-session 15). NAME 'survey' only builds the survey template."""
+session 15), NO_UPDATE=1 (the campaign without the update). NAME 'survey' only builds the
+survey template."""
 import json, shutil, sys, time
 from pathlib import Path
 from flows.commands.campaign import prefect_env
@@ -18,7 +19,7 @@ if os.environ.get("HOLD_ONE"):
 from oscd_core.synthetic import cached_site
 
 out, name, over = Path(sys.argv[1]).resolve(), sys.argv[2], json.loads(sys.argv[3])
-update = True
+update = not os.environ.get("NO_UPDATE")
 change_over = json.loads(sys.argv[4]) if len(sys.argv) > 4 else {}
 p = DEMO_PRESETS["dev"]
 prefect_env(str(out / "surveyed"))
