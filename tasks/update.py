@@ -71,9 +71,8 @@ def update_config(spec: str | Mapping) -> UpdateConfig:
 
 #: the localised frame (0-based) a round's update holds out, for the PSNR in the history and the
 #: report's picture: one frame only, so the update learns from every other frame of the round
-#: (holding out every 5th left 20 frames of 25; with 24, round 3 of the 3-round indoor dev
-#: campaign rose from 0.529 to 0.547 F1, an outdoor one stayed within 0.003: README "Scene
-#: update", session 15)
+#: (holding out every 5th left 20 frames of 25; with 24, round 3 of three 3-round dev campaigns
+#: moved by +0.018, −0.003 and +0.006 F1: README "Scene update", session 15)
 HELDOUT_POSITION = 4
 
 
