@@ -262,8 +262,9 @@ def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
     ])
 
 
-def similarity_align(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Umeyama: scale s, rotation R, translation t minimising |s R src + t − dst|²."""
+def similarity_align(src: np.ndarray, dst: np.ndarray, scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
+    """Umeyama: scale s, rotation R, translation t minimising |s R src + t − dst|² (scale=False: s = 1,
+    the rigid fit)."""
     src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)
     mu_s, mu_d = src.mean(0), dst.mean(0)
     xs, xd = src - mu_s, dst - mu_d
@@ -273,7 +274,7 @@ def similarity_align(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarra
         D[2, 2] = -1
     R = U @ D @ Vt
     var_s = (xs ** 2).sum() / len(src)
-    s = float(np.trace(np.diag(S) @ D) / var_s)
+    s = float(np.trace(np.diag(S) @ D) / var_s) if scale else 1.0
     t = mu_d - s * R @ mu_s
     return s, R, t
 

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .camera import rotmat_to_quat
 from .errors import InputError
 
 C0 = 0.28209479177387814
@@ -68,6 +69,32 @@ def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
         2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
         2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
     ], -1).reshape(-1, 3, 3)
+
+
+def _quat_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Hamilton product of N×4 (w, x, y, z) quaternions: the rotation b, then a."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
+
+
+def _rotate_sh(sh: torch.Tensor, R: torch.Tensor, degree: int) -> torch.Tensor:
+    """SH coefficients of colours turned with the Gaussian by R: c'(d) = c(Rᵀd) for every direction d.
+    Each band maps into itself, so one K×K matrix fitted by least squares on 512 sampled directions is
+    exact (up to float error)."""
+    if degree < 1:
+        return sh.clone()
+    k = num_sh_bases(degree)
+    dirs = torch.randn(512, 3, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    dirs = dirs / dirs.norm(dim=1, keepdim=True)
+    eye = torch.eye(k, dtype=torch.float64)[None, :, :, None].expand(512, k, k, 1)
+
+    def basis(d: torch.Tensor) -> torch.Tensor:      # 512×K: basis function j at each direction
+        return torch.stack([eval_sh(eye[:, j].expand(512, k, 1), d, degree)[:, 0] for j in range(k)], 1)
+
+    M = torch.linalg.lstsq(basis(dirs), basis(dirs @ R.to(torch.float64))).solution   # B(d) M = B(Rᵀd)
+    return torch.einsum("kj,njc->nkc", M.to(sh.dtype), sh)
 
 
 @dataclass
@@ -164,6 +191,17 @@ class Gaussians:
         pad = torch.zeros(len(self), k - self.sh.shape[1], 3, dtype=self.sh.dtype, device=self.device)
         return replace(self, sh=torch.cat([self.sh, pad], 1))
 
+    def transformed(self, rotation, translation) -> "Gaussians":
+        """The same Gaussians moved rigidly, x → R x + t: means, orientations and the view-dependent
+        colour turn with them (SH bands rotated by a least-squares fit on sampled directions), so
+        each Gaussian looks from every side as it did before the move; ids are kept."""
+        R = torch.as_tensor(np.asarray(rotation), dtype=self.means.dtype, device=self.device)
+        t = torch.as_tensor(np.asarray(translation), dtype=self.means.dtype, device=self.device)
+        qr = torch.as_tensor(rotmat_to_quat(np.asarray(rotation, np.float64)), dtype=self.quats.dtype,
+                             device=self.device)
+        return replace(self, means=self.means @ R.T + t, quats=_quat_multiply(qr.expand_as(self.quats), self.quats),
+                       sh=_rotate_sh(self.sh, R, self.sh_degree))
+
     @staticmethod
     def concat(parts: list["Gaussians"]) -> "Gaussians":
         degree = max(p.sh_degree for p in parts)
@@ -247,6 +285,21 @@ def knn_mean_distance(points: torch.Tensor, k: int = 3) -> torch.Tensor:
     kk = min(k + 1, len(pts))
     d, _ = cKDTree(pts).query(pts, k=kk)
     return torch.as_tensor(d[:, 1:].mean(1), dtype=torch.float32)
+
+
+def single_linkage(points: np.ndarray, eps: float) -> np.ndarray:
+    """Connected components of points linked within `eps` (single linkage): a label per point,
+    0 … n_components − 1."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(pts) == 0:
+        return np.zeros(0, np.int64)
+    pairs = cKDTree(pts).query_pairs(eps, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(pts), len(pts)))
+    return connected_components(graph, directed=False)[1].astype(np.int64)
 
 
 def morton_order(means: torch.Tensor | np.ndarray, bits: int = 21) -> np.ndarray:

@@ -175,18 +175,14 @@ def diff_splats(before: Mapping[str, np.ndarray], after: Mapping[str, np.ndarray
 def cluster_regions(points: np.ndarray, labels: np.ndarray, eps: float,
                     min_size: int = 1) -> list[ChangedRegion]:
     """Single-linkage clusters (link distance eps) of points; labels 0/1/2 = added/removed/modified."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-    from scipy.spatial import cKDTree
+    from oscd_core.gaussians import single_linkage
 
     pts = np.asarray(points, np.float64).reshape(-1, 3)
     if len(pts) == 0:
         return []
-    pairs = cKDTree(pts).query_pairs(eps, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(pts), len(pts)))
-    n_comp, comp = connected_components(graph, directed=False)
+    comp = single_linkage(pts, eps)
     regions = []
-    for c in range(n_comp):
+    for c in range(int(comp.max()) + 1):
         idx = np.flatnonzero(comp == c)
         if len(idx) < min_size:
             continue

@@ -65,6 +65,9 @@ def test_similarity_align_recovers_transform():
     dst = 2.5 * src @ R.T + np.array([1, -2, 3])
     s, R2, t = similarity_align(src, dst)
     assert np.isclose(s, 2.5) and np.allclose(R2, R) and np.allclose(s * src @ R2.T + t, dst)
+    # the rigid fit keeps s = 1: on scaled data it finds the rotation, not the scale
+    s1, R3, _ = similarity_align(src, dst, scale=False)
+    assert s1 == 1.0 and np.allclose(R3, R)
 
 
 @pytest.mark.skipif(not LUND.is_dir(), reason=f"shared data not found at {LUND}")

@@ -116,3 +116,28 @@ def test_morton_order_is_a_spatially_coherent_permutation():
     step = np.linalg.norm(np.diff(pts[p], axis=0), axis=1).mean()
     rand = np.linalg.norm(np.diff(pts, axis=0), axis=1).mean()
     assert step < 0.3 * rand
+
+
+def test_a_moved_gaussian_looks_from_every_side_as_before_the_move():
+    from oscd_core.camera import Camera
+    from oscd_core.render import rasterize
+
+    g = make(80, degree=3, seed=3)
+    g.log_scales = torch.full_like(g.log_scales, -2.5)
+    a, tilt = 0.9, 0.4
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]]) @ \
+        np.array([[1, 0, 0], [0, np.cos(tilt), -np.sin(tilt)], [0, np.sin(tilt), np.cos(tilt)]])
+    t = np.array([0.4, -0.3, 0.2])
+    h = g.transformed(R, t)
+    assert torch.equal(h.ids, g.ids)
+    Rt = torch.as_tensor(R, dtype=torch.float32)
+    assert torch.allclose(h.covariances(), Rt @ g.covariances() @ Rt.T, atol=1e-6)
+    # a camera moved with the set sees exactly what the unmoved camera saw of the unmoved set
+    cam = Camera.look_at([0.3, -4.0, 1.5], [0, 0, 0], [0, 0, 1], 100, 100, 48, 40, 96, 80)
+    moved_cam = cam.with_pose(cam.R @ R.T, cam.t - cam.R @ R.T @ t)
+    before = rasterize(g, cam, backend="torch").color
+    after = rasterize(h, moved_cam, backend="torch").color
+    assert before.abs().max() > 0.1 and (before - after).abs().max() < 1e-4
+    # the view-dependent colour turned with it: without the SH rotation it would differ
+    unturned = rasterize(Gaussians(**{**h.__dict__, "sh": g.sh}), moved_cam, backend="torch").color
+    assert (before - unturned).abs().max() > 1e-2
