@@ -101,7 +101,8 @@ def run_rounds(site_dir: Path, store: Path, site_id: str, change, refine_steps: 
                "errors": round_errors(masks, gt, stale, added),
                "update_psnr": upd.get("psnr_heldout"), "update_psnr_before": upd.get("psnr_heldout_before"),
                "update_s": upd.get("seconds"), "removed": upd.get("removed"), "added": upd.get("added"),
-               "adapted": upd.get("adapted"), "store_growth_mib": round((site.disk_bytes() - size0) / 2 ** 20, 3),
+               "adapted": upd.get("adapted"), "moved": upd.get("moved"),
+               "store_growth_mib": round((site.disk_bytes() - size0) / 2 ** 20, 3),
                "seconds": round(time.perf_counter() - t, 1)}
         rows.append(row)
         extra = (f"; update: held-out PSNR {_f(row['update_psnr'], '.2f')} dB (reference "

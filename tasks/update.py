@@ -58,7 +58,8 @@ class RoundUpdate:
                 "gaussians": len(self.gaussians), "next_id": self.next_id, "heldout": self.heldout,
                 "psnr_heldout": self.psnr_heldout, "psnr_heldout_before": self.psnr_heldout_before,
                 "seconds": self.seconds.get("total"), "rule": self.info.get("rule"),
-                "train_frames": self.info.get("train_frames")}
+                "train_frames": self.info.get("train_frames"),
+                "moved": sum(bool(m.get("accepted")) for m in self.info.get("moved_objects", ()))}
 
 
 def update_config(spec: str | Mapping) -> UpdateConfig:

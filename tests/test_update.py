@@ -100,6 +100,9 @@ CONFIG = UpdateConfig.preset("cpu", dilate_px=7, erode_px=5, kernel_side=0, sele
                              max_new_points=1500)
 
 
+RELOCATE = CONFIG.model_copy(update={"relocate_moved": True})
+
+
 @pytest.fixture(scope="module")
 def updated(scene):
     return update_scene(scene["ref"], scene["frames"], scene["masks"], CONFIG, next_id=50_000, progress=False)
@@ -435,3 +438,65 @@ def test_seen_mode_leaves_faint_gaussians_their_colour():
         moved[mode] = (out.sh != g.sh).reshape(len(g), -1).any(1)
     assert moved["visible"][faint].float().mean() > 0.9
     assert not moved["seen"][faint].any() and moved["seen"][seen].float().mean() > 0.9
+
+
+def test_a_moved_object_keeps_its_surveyed_shape_and_gets_fresh_ids():
+    """B moves 0.6 m and turns 30°; the round sees it from one side only and rebuilt that side
+    (noisily). Its surveyed Gaussians, far sides included, replace the rebuilt ones; a red box the
+    round added stays as rebuilt."""
+    from scipy.spatial import cKDTree
+
+    from oscd_core.update.optimise import changed_region
+    from oscd_core.update.relocate import relocate_moved
+
+    rng = np.random.default_rng(1)
+    gr, B = ground(rng), box(rng, B_CENTER, (0.1, 0.3, 0.85))
+    face = B.means[:, 0] > B_CENTER[0] + HALF - 0.01           # one yellow side: B has one way to stand
+    B.sh[face, 0] = rgb_to_sh(torch.tensor([0.9, 0.8, 0.1]))
+    ref = Gaussians.concat([gr, B])
+    ref.ids = torch.arange(len(ref))
+    ng = len(gr)
+    c30, s30 = np.cos(np.pi / 6), np.sin(np.pi / 6)
+    turn = np.array([[c30, -s30, 0], [s30, c30, 0], [0, 0, 1]])
+    centre = np.array([*B_CENTER, HALF])
+    moved = B.transformed(turn, centre + np.array([-0.5, -0.35, 0.0]) - turn @ centre)
+    red = box(rng, A_CENTER, (0.85, 0.3, 0.1))
+    post = Gaussians.concat([gr, moved, red])
+    cams = [c for i, c in enumerate(ring_cameras(12, w=160, h=120)) if i in (7, 8, 9, 10, 11)]   # one side
+    images, targets = [], []
+    with torch.no_grad():
+        for c in cams:
+            images.append(rasterize(post, c, backend="numba").color.clamp(0, 1))
+            targets.append(((indicator(post, slice(ng, None), c) > 0.5)
+                            | (indicator(ref, slice(ng, None), c) > 0.5)).numpy())
+    seen_ref = changed_region(ref, cams, None, 1 / 255)
+    removed = seen_ref.clone()
+    removed[:ng] = False                                # the removal rule took B's seen side
+    seen_post = changed_region(post, cams, None, 1 / 255)
+    rebuilt = post.select(torch.nonzero(seen_post[ng:]).squeeze(1) + ng)
+    rebuilt.means = rebuilt.means + 0.01 * torch.randn(rebuilt.means.shape, generator=torch.Generator().manual_seed(0))
+    rebuilt.ids = torch.arange(60_000, 60_000 + len(rebuilt))
+    new, removed_after, tried, moved_ids, nid = relocate_moved(ref, removed, rebuilt, images, cams, targets,
+                                                               RELOCATE, 70_000)
+    accepted = [r for r in tried if r.accepted]
+    assert len(accepted) == 1 and abs(accepted[0].record()["turn_deg"] - 30) < 3
+    assert len(moved_ids) and moved_ids.min() >= 70_000 and nid == 70_000 + len(moved_ids)
+    # every Gaussian of B is gone from its old place and stands where B went, the sides no frame saw too
+    assert removed_after[ng:].float().mean() > 0.9 and not removed_after[:ng].any()
+    mine = new.select(torch.from_numpy(np.isin(new.ids.numpy(), moved_ids)))
+    d, _ = cKDTree(mine.means.numpy()).query(moved.means.numpy())
+    unseen = ~changed_region(moved, cams, None, 1 / 255).numpy()
+    above = moved.means[:, 2].numpy() > 0.06          # the floor's band does not move (the floor stays)
+    assert unseen.sum() > 50 and (d[above] < 0.02).mean() > 0.95 and (d[unseen & above] < 0.02).mean() > 0.95
+    # the rebuilt side of B is replaced, the added red box is not
+    kept = new.select(torch.from_numpy(~np.isin(new.ids.numpy(), moved_ids)))
+    dr, _ = cKDTree(red.means.numpy()).query(kept.means.numpy())
+    assert len(kept) and (dr < 0.03).mean() > 0.95
+    assert seen_post[ng + len(moved):].sum() <= len(kept)
+
+
+def test_an_added_object_is_not_taken_for_a_removed_one_moved(scene, updated):
+    # the fixture's round removes a blue box and adds a red one of the same shape nearby
+    assert updated.info["moved_objects"] == []          # off by default
+    res = update_scene(scene["ref"], scene["frames"], scene["masks"], RELOCATE, next_id=50_000, progress=False)
+    assert res.info["moved_objects"] and not any(m["accepted"] for m in res.info["moved_objects"])

@@ -303,8 +303,9 @@ def round_show(site: str = typer.Argument(...), round: int = typer.Argument(...,
                        f"(+{r.added} −{r.removed} ~{r.modified})")
     upd = m.get("update")
     if upd:
+        moved = f", {upd['moved']} moved object(s) kept their surveyed shape" if upd.get("moved") else ""
         typer.echo(f"  scene update: −{upd['removed']} +{upd['added']} Gaussians, {upd['adapted']} "
-                   f"appearance-adapted, {upd['reshaped']} reshaped; held-out {upd.get('heldout')}: PSNR "
+                   f"appearance-adapted, {upd['reshaped']} reshaped{moved}; held-out {upd.get('heldout')}: PSNR "
                    f"{_fmt(upd.get('psnr_heldout'), '.2f')} dB (before {_fmt(upd.get('psnr_heldout_before'), '.2f')})")
     elif summary.status == "complete":
         typer.echo("  scene update: not run (--no-update)")

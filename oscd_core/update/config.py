@@ -92,6 +92,31 @@ class UpdateConfig(BaseModel):
                                                             "pixel in any view is 'in the changed region'")
     freeze_unchanged: bool = Field(True, description="Gaussians outside the changed region keep their geometry "
                                                      "bit for bit (False: the official code trains every Gaussian)")
+    relocate_moved: bool = Field(False, description="step 4b (relocate.py): a cluster of removed reference Gaussians "
+                                 "that fits what the round rebuilt by a turn and a level shift replaces it, moved, so "
+                                 "a moved object keeps its surveyed shape instead of being rebuilt from one path. Off "
+                                 "in every preset: on three 3-round dev campaigns it found the moves (within 1–3° and "
+                                 "a few mm) but moved round 3 by −0.001 to +0.004 F1 and its stale rate by 0 to "
+                                 "−0.06 points, and one round's held-out PSNR by −1.2 dB (README, session 16)")
+    relocate_min_gaussians: int = Field(200, ge=1, description="moved objects: the smallest cluster considered")
+    relocate_link: float = Field(1.5, gt=0.0, description="moved objects: clusters link Gaussians within this many "
+                                 "times the reference's typical spacing (median 4th-neighbour distance)")
+    relocate_max_shift: float = Field(4.0, gt=0.0, description="moved objects: the largest shift of the object's "
+                                      "centroid, in object radii (RMS distance of its Gaussians to their centroid): "
+                                      "farther, a removed object and a similar one added are more likely than a "
+                                      "move (dev outdoor s15: a crate removed and a stack of crates added 3.1 m "
+                                      "away, 10 radii, explained 0.84)")
+    relocate_colour_scale: float = Field(0.1, gt=0.0, description="moved objects: in the rigid fit a colour "
+                                         "difference of this much counts as far as one link distance")
+    relocate_fit_points: int = Field(2000, ge=10, description="moved objects: the rigid fit uses at most this many "
+                                     "removed Gaussians (and twice as many new ones) per cluster")
+    relocate_min_explained: float = Field(0.4, ge=0.0, le=1.0, description="moved objects: the moved cluster "
+                                          "must lower the L1 to the round's frames, against the scene without the "
+                                          "object there, by at least this share of what the rebuilt object lowers "
+                                          "it (the rebuilt one was trained on those frames)")
+    relocate_candidates: int = Field(3, ge=1, description="moved objects: rigid fits per removed cluster (lowest "
+                                     "RMS first) that the photometric check compares")
+    relocate_check_frames: int = Field(6, ge=1, description="moved objects: frames the photometric check renders")
     adapt_color: bool = Field(True, description="Gaussians outside the change may adapt their colour (SH)")
     global_color_unchanged: Literal["visible", "seen", "none"] = Field(
         "seen", description="which Gaussians outside the changed region the global optimisation may recolour "

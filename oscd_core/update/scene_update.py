@@ -3,7 +3,8 @@
 masks (dilate / erode) → the reference's colours fitted to the round's lighting (held where
 only the survey's views see them) → seed points of the new geometry (changes and parts the
 reference does not cover) → selective reconstruction of the new Gaussians → removal of
-reference Gaussians whose surface is gone → merge → restricted global optimisation → new
+reference Gaussians whose surface is gone → moved objects: removed clusters that fit new ones
+rigidly replace them, moved → merge → restricted global optimisation → new
 Gaussians that cover, from the survey's views, what the round never saw are dropped. Returns
 the updated Gaussians and a record of what happened (ids removed / added / colour-adapted,
 seconds per step).
@@ -29,6 +30,7 @@ from .appearance import fit_colors
 from .config import UpdateConfig
 from .masks import resize_mask, uncovered_pixels, update_masks
 from .optimise import changed_region, optimise_merged, replay_views
+from .relocate import relocate_moved
 from .removal import select_removed
 from .seed import seed_new_geometry
 from .selective import match_colors, new_gaussians, reconstruct_selected
@@ -179,6 +181,12 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
     removed = select_removed(reference, new, cams, ero, cfg, raw)
     t["removal"] = time.perf_counter() - t1
 
+    # 4b. moved objects: removed clusters that fit new ones by a rigid motion replace them, moved
+    t1 = time.perf_counter()
+    new, removed, relocations, moved_ids, nid = relocate_moved(reference, removed, new, images, cams, targets, cfg,
+                                                               max(nid, new.next_id() if len(new) else 0))
+    t["relocate"] = time.perf_counter() - t1
+
     # 5. merge, restricted global optimisation
     t1 = time.perf_counter()
     kept = reference.select(~removed)
@@ -201,7 +209,7 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
     n_unsupported = 0
     if cfg.unseen_max_weight > 0 and unseen is not None:
         on_cpu = result.detach().to("cpu")
-        new_rows = ~torch.isin(on_cpu.ids, source.ids.cpu())
+        new_rows = ~torch.isin(on_cpu.ids, source.ids.cpu()) & ~torch.isin(on_cpu.ids, torch.from_numpy(moved_ids))
         drop = unsupported_new(on_cpu, new_rows, work, unseen, cfg.unseen_max_weight)
         n_unsupported = int(drop.sum())
         if n_unsupported:
@@ -215,7 +223,7 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
             "unseen_survey_pixels": 0 if unseen is None else int(sum(u.sum() for u in unseen)),
             "seed_points": dict(seeds.source), "new_after_selective": len(new),
             "removed_by_rule": int(removed.sum()), "active": int(active.sum()), "replay_views": len(replay),
-            "unsupported_new": n_unsupported,
+            "unsupported_new": n_unsupported, "moved_objects": [r.record() for r in relocations],
             "gaussians": len(result), "rule": cfg.removal_rule,
             "steps": {"selective": cfg.selective_iterations, "global": cfg.global_iterations}}
     log.info("update: %d removed, %d added, %d colour-adapted, %d reshaped; %d Gaussians; %.1f s",
