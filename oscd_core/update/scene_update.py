@@ -180,6 +180,7 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
     t1 = time.perf_counter()
     removed = select_removed(reference, new, cams, ero, cfg, raw)
     t["removal"] = time.perf_counter() - t1
+    n_rule, n_selective = int(removed.sum()), len(new)
 
     # 4b. moved objects: removed clusters that fit new ones by a rigid motion replace them, moved
     t1 = time.perf_counter()
@@ -221,8 +222,8 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
     removed_ids, added_ids, adapted_ids, reshaped_ids = _id_diff(source, result)
     info = {"changed_pixels": n_changed, "uncovered_pixels": int(sum(u.sum() for u in uncovered)),
             "unseen_survey_pixels": 0 if unseen is None else int(sum(u.sum() for u in unseen)),
-            "seed_points": dict(seeds.source), "new_after_selective": len(new),
-            "removed_by_rule": int(removed.sum()), "active": int(active.sum()), "replay_views": len(replay),
+            "seed_points": dict(seeds.source), "new_after_selective": n_selective,
+            "removed_by_rule": n_rule, "active": int(active.sum()), "replay_views": len(replay),
             "unsupported_new": n_unsupported, "moved_objects": [r.record() for r in relocations],
             "gaussians": len(result), "rule": cfg.removal_rule,
             "steps": {"selective": cfg.selective_iterations, "global": cfg.global_iterations}}
