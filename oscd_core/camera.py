@@ -262,6 +262,19 @@ def quat_to_rotmat(q: np.ndarray) -> np.ndarray:
     ])
 
 
+def rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray | None = None) -> float:
+    """The angle (degrees) of the rotation Ra·Rbᵀ (Rb None: of Ra itself)."""
+    R = np.asarray(Ra, np.float64) if Rb is None else np.asarray(Ra, np.float64) @ np.asarray(Rb, np.float64).T
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def fit_plane(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """(centroid, unit normal, rms distance) of the least-squares plane of N×3 points."""
+    c = points.mean(0)
+    _, s, vt = np.linalg.svd(points - c, full_matrices=False)
+    return c, vt[2], float(s[2] / np.sqrt(len(points)))
+
+
 def similarity_align(src: np.ndarray, dst: np.ndarray, scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
     """Umeyama: scale s, rotation R, translation t minimising |s R src + t − dst|² (scale=False: s = 1,
     the rigid fit)."""

@@ -287,6 +287,17 @@ def knn_mean_distance(points: torch.Tensor, k: int = 3) -> torch.Tensor:
     return torch.as_tensor(d[:, 1:].mean(1), dtype=torch.float32)
 
 
+def typical_spacing(points: np.ndarray, sample: int = 20000, seed: int = 0) -> float:
+    """Median distance of a point to its 4th-nearest neighbour (over at most `sample` points,
+    drawn with `seed`): the set's typical spacing. Needs at least 5 points."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    queries = pts if len(pts) <= sample else pts[np.random.default_rng(seed).choice(len(pts), sample, replace=False)]
+    d, _ = cKDTree(pts).query(queries, k=5)
+    return float(np.median(d[:, 4]))
+
+
 def single_linkage(points: np.ndarray, eps: float) -> np.ndarray:
     """Connected components of points linked within `eps` (single linkage): a label per point,
     0 … n_components − 1."""

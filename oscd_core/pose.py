@@ -21,7 +21,7 @@ import torch
 from pydantic import BaseModel, Field
 from tqdm.auto import tqdm
 
-from .camera import Camera
+from .camera import Camera, rotation_angle_deg
 from .errors import InputError
 from .config import preset_values
 from .features import FeatureConfig, Keypoints, as_float_rgb, get_extractor, mutual_nn_matches
@@ -82,11 +82,6 @@ POSE_PRESETS: dict[str, dict] = {
 # ---------------------------------------------------------------------------------------
 # geometry: triangulation and PnP
 # ---------------------------------------------------------------------------------------
-def _rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
-    c = (np.trace(Ra @ Rb.T) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
-
-
 def triangulate_multiview(xn: np.ndarray, P: np.ndarray, mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Batched linear (DLT) multi-view triangulation.
 
@@ -568,4 +563,4 @@ class Localiser:
 
 def pose_errors(est: Camera, gt: Camera) -> tuple[float, float]:
     """(rotation error in degrees, camera-centre distance) between two cameras in one frame."""
-    return _rotation_angle_deg(est.R, gt.R), float(np.linalg.norm(est.center - gt.center))
+    return rotation_angle_deg(est.R, gt.R), float(np.linalg.norm(est.center - gt.center))

@@ -200,16 +200,14 @@ def auto_link_distance(splat: Mapping[str, np.ndarray], settings: StoreSettings,
     """Link distance of changed-region clusters: the larger of a fraction of the scene's
     bounding-box diagonal and a multiple of its typical spacing (median 4th-neighbour
     distance), so sparse and dense scenes both give connected regions."""
-    from scipy.spatial import cKDTree
+    from oscd_core.gaussians import typical_spacing
 
     pts = np.asarray(splat["means"], np.float64).reshape(-1, 3)
     if len(pts) < 5:
         return 1.0
     lo, hi = np.percentile(pts, 1, axis=0), np.percentile(pts, 99, axis=0)
     eps = float(np.linalg.norm(hi - lo)) * settings.cluster_eps_fraction
-    queries = pts if len(pts) <= sample else pts[np.random.default_rng(seed).choice(len(pts), sample, replace=False)]
-    d, _ = cKDTree(pts).query(queries, k=5)
-    return max(eps, settings.cluster_spacing_factor * float(np.median(d[:, 4]))) or 1.0
+    return max(eps, settings.cluster_spacing_factor * typical_spacing(pts, sample, seed)) or 1.0
 
 
 def summarise_splat_change(before: Mapping[str, np.ndarray], after: Mapping[str, np.ndarray],

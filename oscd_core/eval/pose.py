@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import Camera, scene_extent, similarity_align, undistort_colmap_model
+from ..camera import Camera, rotation_angle_deg, scene_extent, similarity_align, undistort_colmap_model
 from ..errors import InputError, OscdError
 from ..io import read_colmap_model, read_image
 from ..pose import Localiser, PoseConfig, build_pose_index
@@ -101,8 +101,7 @@ def _errors(est: dict[str, Camera], gt: dict[str, Camera], sim, extent: float) -
         R_gt_frame = c.R @ Ra.T
         centre = s * Ra @ c.center + ta
         g = gt[n]
-        cosang = np.clip((np.trace(R_gt_frame @ g.R.T) - 1) / 2, -1, 1)
-        rot.append(float(np.degrees(np.arccos(cosang))))
+        rot.append(rotation_angle_deg(R_gt_frame, g.R))
         trans.append(float(np.linalg.norm(centre - g.center) / extent))
     return rot, trans
 

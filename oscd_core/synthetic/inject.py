@@ -24,11 +24,11 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..camera import Camera, write_colmap_text
+from ..camera import Camera, fit_plane, write_colmap_text
 from ..errors import InputError
 from .generate import MANIFEST, write_site_atomically
 from .inject_capture import Capture, load_capture, scene_depths
-from .inject_geometry import (ObjectView, SurfaceFrame, backproject_map, fit_plane, frame_from_normal,
+from .inject_geometry import (ObjectView, SurfaceFrame, backproject_map, frame_from_normal,
                               local_support, object_state, patch_mask, penetration, render_object, visible_pixels)
 from .raycast import DeviceTextures
 from .scene import INDOOR_CATEGORIES, OUTDOOR_CATEGORIES, make_object

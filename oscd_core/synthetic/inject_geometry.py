@@ -66,13 +66,6 @@ def backproject_map(cam: Camera, depth: np.ndarray) -> np.ndarray:
     return (xc.reshape(-1, 3) - cam.t) @ cam.R
 
 
-def fit_plane(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-    """(centroid, unit normal, rms distance) of the least-squares plane of N×3 points."""
-    c = points.mean(0)
-    _, s, vt = np.linalg.svd(points - c, full_matrices=False)
-    return c, vt[2], float(s[2] / np.sqrt(len(points)))
-
-
 def local_support(cam: Camera, world: np.ndarray, depth: np.ndarray, row: int, col: int, radius: float
                   ) -> np.ndarray:
     """Real surface points of view `cam` within 3D distance `radius` of pixel (row, col)."""

@@ -34,8 +34,8 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from ..camera import Camera, similarity_align
-from ..gaussians import Gaussians, sh_to_rgb, single_linkage
+from ..camera import Camera, fit_plane, rotation_angle_deg, similarity_align
+from ..gaussians import Gaussians, sh_to_rgb, single_linkage, typical_spacing
 from ..render import rasterize
 from .config import UpdateConfig
 from .optimise import changed_region
@@ -65,7 +65,7 @@ class Relocation:
         def num(v: float, digits: int):
             return round(float(v), digits) if np.isfinite(v) else None
 
-        turn = float(np.degrees(np.arccos(np.clip((np.trace(self.rotation) - 1) / 2, -1, 1))))
+        turn = rotation_angle_deg(self.rotation)
         shift = self.rotation @ self.centre + self.translation - self.centre
         return {"removed": self.removed, "new": self.new, "turn_deg": round(turn, 2),
                 "shift": [round(float(v), 4) for v in shift], "rms": num(self.rms, 5),
@@ -102,8 +102,7 @@ def floor_plane(cameras: Sequence[Camera], points: np.ndarray | None = None, spa
             best, best_n = inl, int(inl.sum())
     if best is None or best_n < 0.05 * len(pts):
         return up, None
-    centre = pts[best].mean(0)
-    n = np.linalg.svd(pts[best] - centre, full_matrices=False)[2][-1]
+    centre, n, _ = fit_plane(pts[best])
     n = n if n @ up >= 0 else -n
     return n, float(n @ centre)
 
@@ -161,15 +160,6 @@ def fit_rigid(source: np.ndarray, target: np.ndarray, up: np.ndarray, start: np.
         d, _ = tree.query(np.hstack([src @ R.T + t, sc]))
         fits.append((R, t, float(np.sqrt(np.mean(np.sort(d)[: max(1, int(keep * len(d)))] ** 2)))))
     return sorted(fits, key=lambda f: f[2])
-
-
-def _spacing(points: np.ndarray, sample: int = 20000) -> float:
-    """Median distance to the 4th-nearest neighbour (the scene's typical Gaussian spacing)."""
-    pts = np.asarray(points, np.float64)
-    if len(pts) < 5:
-        return 1.0
-    q = pts if len(pts) <= sample else pts[np.random.default_rng(0).choice(len(pts), sample, replace=False)]
-    return float(np.median(cKDTree(pts).query(q, k=5)[0][:, 4])) or 1.0
 
 
 def _sample(n: int, at_most: int) -> np.ndarray:
@@ -235,6 +225,15 @@ def _l1(scenes: Sequence[Gaussians | torch.Tensor], parts: Sequence[Gaussians], 
     return list(sums / max(count, 1)), count
 
 
+def _new_side(new: Gaussians, up: np.ndarray, floor: float | None, eps: float, n_min: int):
+    """The new Gaussians' points and colours, which of them lie off the floor, and the centroids of
+    their clusters off the floor (the fit's starts)."""
+    pts = new.means.detach().cpu().numpy().astype(np.float64)
+    rgb = sh_to_rgb(new.sh[:, 0]).clamp(0, 1).detach().cpu().numpy()
+    off = np.ones(len(pts), bool) if floor is None else np.abs(pts @ up - floor) > 0.5 * eps
+    return pts, rgb, off, [pts[off][c].mean(0) for c in _clusters(pts[off], eps, n_min)]
+
+
 def _renders(g: Gaussians, cameras, frames, backend) -> list[torch.Tensor]:
     with torch.no_grad():
         return [rasterize(g, cameras[i], backend=backend).color.clamp(0, 1) for i in frames]
@@ -254,7 +253,8 @@ def relocate_moved(reference: Gaussians, removed: torch.Tensor, new: Gaussians, 
     if not config.relocate_moved or int(removed.sum()) < n_min or len(new) < n_min:
         return none
     ref_pts = reference.means.detach().cpu().numpy().astype(np.float64)
-    eps = config.relocate_link * _spacing(ref_pts)
+    spacing = typical_spacing(ref_pts) if len(ref_pts) >= 5 else 1.0
+    eps = config.relocate_link * (spacing or 1.0)
     up, floor = floor_plane(cameras, ref_pts, eps)
     on_floor = np.zeros(len(ref_pts), bool) if floor is None else np.abs(ref_pts @ up - floor) <= 0.5 * eps
     gone = np.flatnonzero(removed.cpu().numpy() & ~on_floor)          # the floor does not move
@@ -269,17 +269,17 @@ def relocate_moved(reference: Gaussians, removed: torch.Tensor, new: Gaussians, 
     ref_tree = cKDTree(ref_pts)
     removed = removed.clone()
     tried: list[Relocation] = []
-    rebuilt = None
+    rebuilt = new_side = None           # both stand until a move changes the new Gaussians
     moved_ids: list[np.ndarray] = []
     for rows in moved_from:
         rows = _whole_object(ref_pts, rows, ~removed.numpy() & ~on_floor, ~seen, eps, ref_tree)
-        new_pts = new.means.detach().cpu().numpy().astype(np.float64)
-        new_rgb = sh_to_rgb(new.sh[:, 0]).clamp(0, 1).detach().cpu().numpy()
+        if new_side is None:
+            new_side = _new_side(new, up, floor, eps, n_min)
+        new_pts, new_rgb, off, centroids = new_side
         src = ref_pts[rows]
         centre, radius = src.mean(0), _radius(src)
         fits = []
-        off = np.ones(len(new_pts), bool) if floor is None else np.abs(new_pts @ up - floor) > 0.5 * eps
-        for start in [new_pts[off][c].mean(0) for c in _clusters(new_pts[off], eps, n_min)] + [centre]:
+        for start in centroids + [centre]:
             if np.linalg.norm(start - centre) > (config.relocate_max_shift + 1) * radius + eps:
                 continue
             near = off & (np.linalg.norm(new_pts - start, axis=1) <= 2 * radius + eps)
@@ -290,11 +290,11 @@ def relocate_moved(reference: Gaussians, removed: torch.Tensor, new: Gaussians, 
             distinct: list[np.ndarray] = []
             for R, t, rms in fit_rigid(src[a], new_pts[b], up, start, ref_rgb[rows][a], new_rgb[b],
                                        eps / config.relocate_colour_scale):
-                turn = np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1)))
+                turn = rotation_angle_deg(R)
                 shift = np.linalg.norm(R @ centre + t - centre)
                 if (shift < eps and turn < 5) or shift > config.relocate_max_shift * radius + eps:
                     continue        # no move (not a moved object), or farther than an object is moved
-                if any(np.degrees(np.arccos(np.clip((np.trace(R @ q.T) - 1) / 2, -1, 1))) < 10 for q in distinct):
+                if any(rotation_angle_deg(R, q) < 10 for q in distinct):
                     continue
                 distinct.append(R)
                 fits.append(Relocation(len(rows), int(near.sum()), R, t, rms, centre))
@@ -334,7 +334,7 @@ def relocate_moved(reference: Gaussians, removed: torch.Tensor, new: Gaussians, 
             next_id += len(moved)
             moved_ids.append(moved.ids.numpy())
             new = Gaussians.concat([rest, moved]) if len(rest) else moved
-            rebuilt = None
+            rebuilt = new_side = None
             log.info("update: %d surveyed Gaussians moved (%.0f° turn, shift %s) replace the rebuilt object",
                      len(moved), cand.record()["turn_deg"], cand.record()["shift"])
     ids = np.concatenate(moved_ids) if moved_ids else np.zeros(0, np.int64)

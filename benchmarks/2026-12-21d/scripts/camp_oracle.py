@@ -11,7 +11,8 @@ from flows.commands.update import _survey_template
 from flows.demo import DEMO_PRESETS, run_rounds
 from oscd_core.synthetic import cached_site
 from oscd_core.gaussians import Gaussians
-from oscd_core.update.relocate import _spacing, _turn
+from oscd_core.gaussians import typical_spacing as _spacing
+from oscd_core.update.relocate import _turn
 import oscd_core.update.scene_update as SU
 
 out, name = Path(sys.argv[1]).resolve(), sys.argv[2]

@@ -3,7 +3,7 @@ from pathlib import Path
 import numpy as np
 from storage.store import CampaignStore
 from oscd_core.gaussians import single_linkage
-from oscd_core.update.relocate import _spacing
+from oscd_core.gaussians import typical_spacing as _spacing
 store_root = Path(sys.argv[1]); site_dir = Path(sys.argv[2]); k = int(sys.argv[3])
 site = CampaignStore(store_root).site("bench-site")
 ref = site.at(k - 1).reference_splat(); out = site.at(k).reference_splat()

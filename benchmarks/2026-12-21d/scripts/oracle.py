@@ -4,7 +4,8 @@ from pathlib import Path
 import numpy as np, torch
 from scipy.spatial import cKDTree
 from oscd_core.gaussians import Gaussians
-from oscd_core.update.relocate import _l1, _spacing, fit_rigid, floor_plane, _turn
+from oscd_core.gaussians import typical_spacing as _spacing
+from oscd_core.update.relocate import _l1, fit_rigid, floor_plane, _turn
 torch.set_num_threads(1)
 args = torch.load(sys.argv[1], weights_only=False)
 reference, removed, new, images, cams, targets, extent, cfg, nid = args

@@ -1,7 +1,8 @@
 import json, logging, sys, time
 import numpy as np, torch
 logging.basicConfig(level=logging.WARNING); logging.getLogger("oscd_core.update.relocate").setLevel(logging.DEBUG)
-from oscd_core.update.relocate import relocate_moved, floor_plane, _spacing
+from oscd_core.gaussians import typical_spacing as _spacing
+from oscd_core.update.relocate import relocate_moved, floor_plane
 torch.set_num_threads(1)
 reference, removed, new, images, cams, targets, extent, cfg, nid = torch.load(sys.argv[1], weights_only=False)
 from oscd_core.update import UpdateConfig
