@@ -375,6 +375,43 @@ def test_pixels_the_survey_never_saw_are_not_flagged(wall_state):
 # ---------------------------------------------------------------------------------------
 # cues and plug-ins
 # ---------------------------------------------------------------------------------------
+def test_feature_cue_compares_the_frame_relit_so_a_shadow_is_not_new_texture():
+    """A soft shadow multiplies the frame by a smooth gain; dense features saw it as change.
+    Relit to the render's local brightness (`relit`, the cpu preset's feature cue), the frame's
+    features see less of the shadow and as much of a patch of new texture."""
+    from oscd_core.change.cues import _to_chw, get_dense_features, relit
+    from oscd_core.synthetic.textures import make_texture
+
+    rng = np.random.default_rng(0)
+    H, W = 240, 320
+    shadow = np.zeros((H, W), np.float32)
+    shadow[40:200, 20:150] = 1
+    shadow = cv2.GaussianBlur(shadow, (0, 0), 3)
+    new = np.zeros((H, W), bool)
+    new[80:160, 200:290] = True
+    cfg = ChangeConfig.preset("cpu").cues
+    assert cfg.feature_relight_sigma > 0 and ChangeConfig.preset("paper").cues.feature_relight_sigma == 0
+    ext = get_dense_features(cfg)
+    for kind in ("stones", "wood"):
+        render = np.ascontiguousarray(make_texture(kind, 320, rng)[:H, :W], dtype=np.float32)
+        frame = render * (1 - 0.5 * shadow)[..., None]
+        frame[new] = make_texture("books", 320, rng)[:80, :90].reshape(-1, 3)
+        f_render = ext(render)
+        sigma = cfg.feature_relight_sigma * W
+        lit = relit(_to_chw(frame), _to_chw(render), sigma)[0].permute(1, 2, 0).numpy()
+        captured = feature_cue(ext(frame), f_render, H, W, normalise=False).numpy()
+        relit_ = feature_cue(ext(np.ascontiguousarray(lit)), f_render, H, W, normalise=False).numpy()
+        in_shadow = shadow > 0.5
+        assert relit_[in_shadow].mean() < 0.75 * captured[in_shadow].mean(), kind
+        assert relit_[new].mean() > 0.9 * captured[new].mean(), kind
+        assert relit_[new].mean() > 4 * relit_[in_shadow].mean(), kind
+    # the relit frame is the frame times one gain for all channels: its chromaticity is the frame's
+    lit_t = relit(_to_chw(frame), _to_chw(render), sigma)[0]
+    gain = lit_t / _to_chw(frame)[0].clamp_min(1e-6)
+    ok = (_to_chw(frame)[0].min(0).values > 0.05) & (lit_t.max(0).values < 1.0)
+    assert float((gain[0] - gain[1])[ok].abs().max()) < 1e-4 and float((gain[0] - gain[2])[ok].abs().max()) < 1e-4
+
+
 def test_cues_normalised_and_localised():
     rng = np.random.default_rng(0)
     a = cv2.GaussianBlur(rng.random((96, 128, 3)).astype(np.float32), (0, 0), 2)

@@ -50,6 +50,12 @@ class CueConfig(BaseModel):
                                  "little are not stretched to [0, 1] in a change-free frame; 0 = off (the paper). "
                                  "7 suits 'xfeat' at feature_upsample 2 with the 'texture' cue (dev suite: change "
                                  "frames reach 6.4–9.5, change-free frames 4.8–7.3); set 0 with 'sam2'")
+    feature_relight_sigma: float = Field(0.025, ge=0.0, description="C_feat compares the render's features with "
+                                         "those of the frame relit to the render's local brightness (one gain "
+                                         "for all channels, a Gaussian of this σ as a fraction of the longer "
+                                         "image side: 0.025 = 8 px at 320 px). Shadows, a moved light and "
+                                         "exposure are such a gain; the features saw them as change, and the "
+                                         "fusion spread them (README, issue 13, session 17). 0 = off (the paper)")
     feature: str = Field("xfeat", description="dense feature plug-in: 'xfeat', 'sam2' or 'none'")
     feature_weight: float = Field(1.0, description="C = C_pix + feature_weight * C_feat (paper: 1)")
     feature_max_side: int = Field(640, description="images are fed to the feature extractor at most this large")
@@ -271,9 +277,9 @@ class ChangeConfig(BaseModel):
 
 
 #: the paper's cues (METHOD.md §3): C_pix = 0.8·L1 + 0.2·(1 − SSIM), XFeat at the frame's
-#: own resolution, plain min–max normalisation of both cues, no floors
+#: own resolution, plain min–max normalisation of both cues, no floors, the frame's features as captured
 PAPER_CUES = {"pixel_cue": "l1_dssim", "feature_upsample": 1.0, "pixel_quantile": 1.0, "pixel_floor": 0.0,
-              "feature_floor": 0.0}
+              "feature_floor": 0.0, "feature_relight_sigma": 0.0}
 #: the paper's masks and refinement: m > 0.5, a fixed 3000 steps after the round, uniform draws
 PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "offline_steps": 3000, "reservoir_views": 0,
                 "refine_block_views": 0}

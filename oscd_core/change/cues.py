@@ -12,7 +12,9 @@ Pixel cue C_pix, one of:
 C_pix is min–max normalised with its `pixel_quantile` quantile as the max (clipped),
 over a range of at least `pixel_floor`, so a frame without changes keeps a low cue.
 Feature cue C_feat = Σ_d |f_inf − f_ren| on a dense feature grid, bilinearly
-upsampled, min–max normalised on its own (the official code re-normalises C_feat with
+upsampled, f_inf of the frame relit to the render's local brightness (`relit`;
+`feature_relight_sigma` 0 = the frame as captured: dense features are not invariant to
+a shadow's gain), min–max normalised on its own (the official code re-normalises C_feat with
 C_pix's range, an apparent bug) over a range of at least `feature_floor`; C = C_pix + C_feat. Dense features come from
 plug-ins chosen by name: `xfeat` (default), `sam2`, `none`.
 """
@@ -82,6 +84,19 @@ def structure_map(a: torch.Tensor, b: torch.Tensor, window: int = 11, sigma: flo
     cab = sab - ma * mb
     c3 = 0.5 * 0.03 ** 2
     return ((cab + c3) / (torch.sqrt(va * vb) + c3)).mean(1)[0]
+
+
+def relit(image: torch.Tensor, target: torch.Tensor, sigma: float, eps: float = 0.02,
+          max_gain: float = 3.0) -> torch.Tensor:
+    """`image` (1×3×H×W) times the smooth luminance gain g = (L̄_target + eps)/(L̄_image + eps), L̄ the
+    channel mean blurred by a Gaussian of `sigma` px, g clipped to [1/max_gain, max_gain]: the frame
+    brought to the render's local brightness. A shadow, a moved light or an exposure change is such a
+    gain, so it leaves the relit frame like the render; new texture or shape is not. One gain for
+    all channels, so a change of colour stays."""
+    k = 2 * math.ceil(3 * sigma) + 1
+    lum = _blur(torch.cat([image.mean(1, keepdim=True), target.mean(1, keepdim=True)], 1), k, sigma)
+    gain = ((lum[:, 1:] + eps) / (lum[:, :1] + eps)).clamp(1.0 / max_gain, max_gain)
+    return (image * gain).clamp(0.0, 1.0)
 
 
 def chromaticity_difference(a: torch.Tensor, b: torch.Tensor, window: int = 11, sigma: float = 1.5,
@@ -308,7 +323,8 @@ def compute_cues(inference, rendered, config: CueConfig | None = None,
                  inference_features: torch.Tensor | None = None) -> ChangeCues:
     """C_pix, C_feat and C of a frame against the reference rendered at its pose.
     `inference_features`: the frame's dense map when already computed (the localiser's
-    XFeat pass gives it), else it is extracted here."""
+    XFeat pass gives it), else it is extracted here; with `feature_relight_sigma` the
+    features are those of the frame relit to the render's local brightness (`relit`)."""
     cfg = config or CueConfig()
     a, b = _to_chw(inference), _to_chw(rendered)
     if a.shape != b.shape:
@@ -320,7 +336,12 @@ def compute_cues(inference, rendered, config: CueConfig | None = None,
     if isinstance(ext, NoFeatures) or cfg.feature_weight == 0:
         cfeat = torch.zeros_like(cpix)
     else:
-        ia = a[0].permute(1, 2, 0).numpy()
+        relight = cfg.feature_relight_sigma * max(H, W)
+        if relight > 0:
+            ia = relit(a, b, relight)[0].permute(1, 2, 0).numpy()
+            inference_features = None   # a dense map of the frame as captured is not that of the relit one
+        else:
+            ia = a[0].permute(1, 2, 0).numpy()
         ib = b[0].permute(1, 2, 0).numpy()
         fa = ext(ia) if inference_features is None else inference_features.float().cpu()
         fb = ext(ib)

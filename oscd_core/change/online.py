@@ -138,7 +138,7 @@ class OnlineDetector:
         self._use_numba = self.config.render_backend == "numba"
         # the localiser's XFeat pass gives the frame's dense map when the cue uses the same one
         c, p = self.config.cues, self.config.pose
-        self._reuse_dense = (c.feature == "xfeat" and c.feature_upsample == 1.0
+        self._reuse_dense = (c.feature == "xfeat" and c.feature_upsample == 1.0 and c.feature_relight_sigma == 0
                              and c.feature_max_side == p.query_max_side and c.feature_weight != 0)
 
     @property
