@@ -397,7 +397,7 @@ def test_feature_cue_compares_the_frame_relit_so_a_shadow_is_not_new_texture():
         frame = render * (1 - 0.5 * shadow)[..., None]
         frame[new] = make_texture("books", 320, rng)[:80, :90].reshape(-1, 3)
         f_render = ext(render)
-        sigma = cfg.feature_relight_sigma * W
+        sigma = cfg.feature_relight_sigma
         lit = relit(_to_chw(frame), _to_chw(render), sigma)[0].permute(1, 2, 0).numpy()
         captured = feature_cue(ext(frame), f_render, H, W, normalise=False).numpy()
         relit_ = feature_cue(ext(np.ascontiguousarray(lit)), f_render, H, W, normalise=False).numpy()

@@ -50,12 +50,14 @@ class CueConfig(BaseModel):
                                  "little are not stretched to [0, 1] in a change-free frame; 0 = off (the paper). "
                                  "7 suits 'xfeat' at feature_upsample 2 with the 'texture' cue (dev suite: change "
                                  "frames reach 6.4–9.5, change-free frames 4.8–7.3); set 0 with 'sam2'")
-    feature_relight_sigma: float = Field(0.025, ge=0.0, description="C_feat compares the render's features with "
+    feature_relight_sigma: float = Field(8.0, ge=0.0, description="C_feat compares the render's features with "
                                          "those of the frame relit to the render's local brightness (one gain "
-                                         "for all channels, a Gaussian of this σ as a fraction of the longer "
-                                         "image side: 0.025 = 8 px at 320 px). Shadows, a moved light and "
+                                         "for all channels from the luminance ratio blurred by a Gaussian of "
+                                         "this σ, px of the processed frame). Shadows, a moved light and "
                                          "exposure are such a gain; the features saw them as change, and the "
-                                         "fusion spread them (README, issue 13, session 17). 0 = off (the paper)")
+                                         "fusion spread them. In px, not a share of the frame: a σ near "
+                                         "XFeat's cells relights changes away too (4 px cost the 160-px test "
+                                         "site 0.11 online F1; README, issue 13, session 17). 0 = off (the paper)")
     feature: str = Field("xfeat", description="dense feature plug-in: 'xfeat', 'sam2' or 'none'")
     feature_weight: float = Field(1.0, description="C = C_pix + feature_weight * C_feat (paper: 1)")
     feature_max_side: int = Field(640, description="images are fed to the feature extractor at most this large")

@@ -336,9 +336,8 @@ def compute_cues(inference, rendered, config: CueConfig | None = None,
     if isinstance(ext, NoFeatures) or cfg.feature_weight == 0:
         cfeat = torch.zeros_like(cpix)
     else:
-        relight = cfg.feature_relight_sigma * max(H, W)
-        if relight > 0:
-            ia = relit(a, b, relight)[0].permute(1, 2, 0).numpy()
+        if cfg.feature_relight_sigma > 0:
+            ia = relit(a, b, cfg.feature_relight_sigma)[0].permute(1, 2, 0).numpy()
             inference_features = None   # a dense map of the frame as captured is not that of the relit one
         else:
             ia = a[0].permute(1, 2, 0).numpy()
