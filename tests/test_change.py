@@ -372,6 +372,90 @@ def test_pixels_the_survey_never_saw_are_not_flagged(wall_state):
     assert ChangeConfig.preset("paper").fusion.min_reference_alpha == 0.0
 
 
+def _guided_reference(guide: np.ndarray, p: np.ndarray, r: int, eps: float) -> np.ndarray:
+    """The guided filter written out window by window (borders replicated): a ridge fit of p
+    on the guide's colours per window, the fits of the windows that cover a pixel averaged."""
+    C, Hh, Ww = guide.shape
+    gp = np.pad(guide, ((0, 0), (r, r), (r, r)), mode="edge")
+    pp = np.pad(p, r, mode="edge")
+    a = np.zeros((C, Hh + 2 * r, Ww + 2 * r))
+    b = np.zeros((Hh + 2 * r, Ww + 2 * r))
+    for y in range(r, Hh + r):                      # window centres inside the image
+        for x in range(r, Ww + r):
+            I = gp[:, y - r:y + r + 1, x - r:x + r + 1].reshape(C, -1)
+            q = pp[y - r:y + r + 1, x - r:x + r + 1].reshape(-1)
+            mi, mq = I.mean(1), q.mean()
+            cov = (I - mi[:, None]) @ (I - mi[:, None]).T / I.shape[1]
+            ak = np.linalg.solve(cov + eps * np.eye(C), (I - mi[:, None]) @ (q - mq) / I.shape[1])
+            a[:, y, x], b[y, x] = ak, mq - ak @ mi
+    a = np.pad(a[:, r:Hh + r, r:Ww + r], ((0, 0), (r, r), (r, r)), mode="edge")   # windows past the border
+    b = np.pad(b[r:Hh + r, r:Ww + r], r, mode="edge")                              # replicate the last ones
+    out = np.zeros((Hh, Ww))
+    for y in range(Hh):
+        for x in range(Ww):
+            ab = a[:, y:y + 2 * r + 1, x:x + 2 * r + 1].reshape(C, -1).mean(1)
+            out[y, x] = ab @ guide[:, y, x] + b[y:y + 2 * r + 1, x:x + 2 * r + 1].mean()
+    return out
+
+
+def test_guided_filter_matches_the_filter_written_window_by_window():
+    from oscd_core.change.snap import guided_filter
+
+    rng = np.random.default_rng(0)
+    guide = rng.random((2, 11, 13))
+    p = (rng.random((11, 13)) > 0.6).astype(np.float64)
+    p[:, :4] = 0.0                                  # windows with one value only: the skipped solves
+    got = guided_filter(torch.from_numpy(guide), torch.from_numpy(p), 2, 1e-2).numpy()
+    np.testing.assert_allclose(got, _guided_reference(guide, p, 2, 1e-2), atol=1e-9)
+
+
+def test_snapped_masks_follow_the_outline_in_the_frame_or_in_the_render():
+    """An added square is an edge of the frame, a removed one an edge of the render: a mask 3 px
+    too wide (the smooth cue's outline) snaps onto either, one 3 px too narrow grows towards it;
+    an empty mask stays empty, and a mask over a guide without edges keeps its place."""
+    from oscd_core.change.snap import edge_guide, snap_mask
+
+    rng = np.random.default_rng(1)
+    Hh, Ww = 60, 80
+    back = np.clip(0.45 + 0.1 * rng.standard_normal((Hh, Ww, 3)), 0, 1).astype(np.float32)   # textured
+    square = np.zeros((Hh, Ww), bool)
+    square[18:42, 25:55] = True
+    with_square = back.copy()
+    with_square[square] = (0.85, 0.3, 0.2)
+    wide = cv2.dilate(square.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+    narrow = cv2.erode(square.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
+
+    def iou(a, b):
+        return (a & b).sum() / (a | b).sum()
+
+    for frame, render in ((with_square, back), (back, with_square)):      # added, removed
+        guide = edge_guide(frame, render)
+        for sub in (1, 2):
+            assert iou(snap_mask(wide, guide, 6, 1e-4, subsample=sub), square) > 0.85 > 0.7 > iou(wide, square)
+            assert iou(snap_mask(narrow, guide, 6, 1e-4, subsample=sub), square) > iou(narrow, square) + 0.04
+        assert not snap_mask(np.zeros((Hh, Ww), bool), guide, 6, 1e-4).any()
+    flat = edge_guide(np.full((Hh, Ww, 3), 0.5, np.float32), np.full((Hh, Ww, 3), 0.5, np.float32))
+    assert iou(snap_mask(wide, flat, 6, 1e-4), wide) > 0.9
+    assert ChangeConfig.preset("cpu").fusion.snap_radius == 0.02 == ChangeConfig.preset("gpu").fusion.snap_radius
+    assert ChangeConfig.preset("paper").fusion.snap_radius == 0.0
+
+
+def test_a_view_with_a_guide_gets_its_mask_snapped(wall_state):
+    from oscd_core.change.snap import snap_mask
+
+    g, cams, cues = wall_state
+    st = _state(g, cams, cues, min_weight=1e-3, mask_rule="fused_cue", cue_weight=0.75, snap_radius=0.1)
+    fusion.optimise(st, 60)
+    plain = st.masks()                               # views without a guide: as before
+    rng = np.random.default_rng(2)
+    for v, (_, inside) in zip(st.views, cues):
+        img = np.repeat(np.where(inside, 0.9, 0.2)[..., None], 3, -1) + 0.02 * rng.standard_normal((H, W, 3))
+        v.guide = torch.from_numpy((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)).reshape(-1)
+    for i, v in enumerate(st.views):
+        r = round(0.1 * W)
+        assert np.array_equal(st.mask(i), snap_mask(plain[v.name], v.guide, r, 1e-4, subsample=max(1, r // 3)))
+
+
 # ---------------------------------------------------------------------------------------
 # cues and plug-ins
 # ---------------------------------------------------------------------------------------

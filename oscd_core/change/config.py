@@ -141,6 +141,15 @@ class FusionConfig(BaseModel):
     support_share: float = Field(2.6e-4, ge=0.0, le=1.0, description="see `support_cue`: the supporting "
                                  "pixels a region needs, as a share of the frame's pixels (2.6e-4: 20 pixels "
                                  "at 320x240)")
+    snap_radius: float = Field(0.0, ge=0.0, le=0.2, description="the masks' boundaries are snapped to the edges "
+                               "of the frame and the render (`snap.snap_mask`: a guided filter of the mask with both "
+                               "as its guide) in windows of this radius, as a share of the frame's longer side (0: "
+                               "off, the paper). The cues are smooth (an 11×11 window, C_feat at a quarter of the "
+                               "resolution), so a thresholded mask's outline lies a few pixels off the object's. "
+                               "The cpu/gpu presets use 0.02 (6 px at 320): on the dev and real suites +0.001 to "
+                               "+0.026 F1 per scene, online and refined (README)")
+    snap_eps: float = Field(1e-4, gt=0.0, description="the guided filter's regulariser (colours in [0, 1]): "
+                            "smaller follows weaker edges")
     regulariser: bool = Field(True, description="the log(1 + mean(M)^2) term of L_SSF (False: paper's ablation)")
     n_iter: int = Field(16, description="Adam steps per incoming frame (paper: 16; speed/accuracy knob)")
     current_frame_prob: float = Field(1 / 3, description="probability that a step uses the current frame")
@@ -288,7 +297,7 @@ PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "offline_steps": 300
 #: this project's masks and refinement (chosen on the dev and real suites together, README)
 OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "refine_steps": None, "refine_steps_per_view": 25,
               "offline_steps": None, "min_weight": 3e-3, "min_reference_alpha": 0.2, "project_values": True,
-              "support_cue": 0.9, "max_value": 1.0}
+              "support_cue": 0.9, "max_value": 1.0, "snap_radius": 0.02}
 
 CHANGE_PRESETS: dict[str, dict] = {
     # 2-core CPU (the default): frames up to 640 px (the 320x240 dev suite at full size), the

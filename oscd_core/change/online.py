@@ -36,6 +36,7 @@ from .cues import ChangeCues, compute_cues, get_dense_features
 from .fusion import fuse_frame, optimise
 from .pipeline import pipelined, with_intra_op_threads
 from .representation import ChangeState, ChangeView
+from .snap import edge_guide
 
 log = logging.getLogger(__name__)
 
@@ -231,6 +232,8 @@ class OnlineDetector:
         t0 = time.perf_counter()
         p.cues = compute_cues(p.image, p.rendered, self.config.cues, self.features, inference_features=p.dense)
         p.view.cue = p.cues.combined.reshape(-1).float().contiguous()
+        if self.config.fusion.snap_radius > 0:
+            p.view.guide = edge_guide(p.image, p.rendered)
         p.dense = None
         p.timings_ms["cues"] = (time.perf_counter() - t0) * 1e3
         return p

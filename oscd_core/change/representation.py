@@ -24,6 +24,7 @@ from ..gaussians import Gaussians
 from ..render import BlendWeights
 from .config import FusionConfig
 from .densify import Splits, effective_render
+from .snap import snap_mask
 from .spill import ARRAYS, ViewCache
 
 
@@ -74,7 +75,9 @@ def ssf_loss(cue: torch.Tensor, m: torch.Tensor, regulariser: bool = True) -> to
 @dataclass
 class ChangeView:
     """One localised frame in the fusion: its camera, flattened cue map C (H·W) and the
-    sparse blending weights as CSR arrays of W (H·W × N) and Wᵀ (N × H·W), int32 indices."""
+    sparse blending weights as CSR arrays of W (H·W × N) and Wᵀ (N × H·W), int32 indices;
+    `guide`: frame and render as H·W·6 uint8 for the masks' edge snap (`snap.edge_guide`;
+    empty when the snap is off)."""
 
     name: str
     camera: Camera
@@ -86,6 +89,7 @@ class ChangeView:
     col_t: torch.Tensor
     val_t: torch.Tensor
     n_gaussians: int
+    guide: torch.Tensor = field(default_factory=lambda: torch.zeros(0, dtype=torch.uint8))
     _W: torch.Tensor | None = field(default=None, repr=False, compare=False)
     _WT: torch.Tensor | None = field(default=None, repr=False, compare=False)
     # spilling (`spill.ViewCache`): the cache that holds the view, its key, its file once spilled
@@ -102,7 +106,10 @@ class ChangeView:
         d = self.__dict__
         if name in ARRAYS and d.get("_file") is not None and d.get("_cache") is not None:
             d["_cache"].load(self)
-            return d[name]
+            if name in d:
+                return d[name]
+        if name == "guide":   # a view pickled or spilled before the edge snap existed has none
+            return torch.zeros(0, dtype=torch.uint8)
         raise AttributeError(f"{type(self).__name__!s} has no attribute {name!r}")
 
     @property
@@ -290,7 +297,8 @@ class ChangeState:
         raised towards 1 where few views have seen the pixel's Gaussians (`support_views`); m read
         as m / max(α, `alpha_floor`), the changed share of R_ref's opacity α there;
         never at pixels where R_ref's opacity is below `min_reference_alpha` (unobserved); only in
-        regions that enough of the frame's own strongly changed pixels support (`support_cue`)."""
+        regions that enough of the frame's own strongly changed pixels support (`support_cue`); its
+        boundary snapped to the edges of the frame and the render (`snap_radius`, views with a guide)."""
         rule = rule or self.config.mask_rule
         v = self.views[i]
         alpha = self.reference_alpha(i) if self.config.support_views > 0 or self.config.min_reference_alpha > 0 \
@@ -311,12 +319,18 @@ class ChangeState:
         elif rule != "fused":
             raise ValueError(f"unknown mask rule {rule!r}; choose 'fused' or 'fused_cue'")
         mask = m > self.config.mask_threshold
-        if self.config.min_reference_alpha > 0:
-            mask &= alpha >= self.config.min_reference_alpha
+        observed = alpha.numpy() >= self.config.min_reference_alpha if self.config.min_reference_alpha > 0 else None
         mask = mask.numpy()
+        if observed is not None:
+            mask &= observed
         if self.config.support_cue > 0:
             mask = supported_regions(mask, v.cue.reshape(v.height, v.width).numpy() > self.config.support_cue,
                                      self.config.support_share * mask.size)
+        if self.config.snap_radius > 0 and v.guide.numel():
+            r = max(1, round(self.config.snap_radius * max(v.height, v.width)))
+            mask = snap_mask(mask, v.guide, r, self.config.snap_eps, subsample=max(1, r // 3))
+            if observed is not None:
+                mask &= observed
         return mask
 
     def reference_alpha(self, i: int) -> torch.Tensor:

@@ -54,7 +54,7 @@ log = logging.getLogger(__name__)
 _POPULATE = getattr(mmap, "MAP_POPULATE", 0)
 
 #: the per-view arrays that are spilled (all other fields are metadata, kept in RAM)
-ARRAYS = ("cue", "crow", "col", "val", "crow_t", "col_t", "val_t")
+ARRAYS = ("cue", "crow", "col", "val", "crow_t", "col_t", "val_t", "guide")
 _ALIGN = 8
 
 
