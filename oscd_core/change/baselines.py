@@ -60,7 +60,7 @@ def mv3dcd_masks(geometry: Gaussians, views: list[ChangeView], cues: dict[str, C
     cfg = resolve_config(config)
     b = cfg.baselines
     fc = cfg.fusion.model_copy(update={"lr": b.mv3dcd_lr, "mask_rule": "fused",   # its masks: m > 0.5 only
-                                       "support_cue": 0.0, "max_value": None})
+                                       "support_cue": 0.0, "max_value": None, "snap_radius": 0.0})
     st = ChangeState.create(geometry, fc)
     st.views = list(views)
 
