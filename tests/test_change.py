@@ -413,7 +413,7 @@ def test_snapped_masks_follow_the_outline_in_the_frame_or_in_the_render():
     """An added square is an edge of the frame, a removed one an edge of the render: a mask 3 px
     too wide (the smooth cue's outline) snaps onto either, one 3 px too narrow grows towards it;
     an empty mask stays empty, and a mask over a guide without edges keeps its place."""
-    from oscd_core.change.snap import edge_guide, snap_mask
+    from oscd_core.change.snap import edge_guide, guided_filter, snap_mask
 
     rng = np.random.default_rng(1)
     Hh, Ww = 60, 80
@@ -434,6 +434,11 @@ def test_snapped_masks_follow_the_outline_in_the_frame_or_in_the_render():
             assert iou(snap_mask(wide, guide, 6, 1e-4, subsample=sub), square) > 0.85 > 0.7 > iou(wide, square)
             assert iou(snap_mask(narrow, guide, 6, 1e-4, subsample=sub), square) > iou(narrow, square) + 0.04
         assert not snap_mask(np.zeros((Hh, Ww), bool), guide, 6, 1e-4).any()
+        small = np.zeros((Hh, Ww), bool)
+        small[20:30, 30:40] = True                   # the bounding box alone is filtered: same result
+        whole = guided_filter(guide.reshape(Hh, Ww, 6).permute(2, 0, 1).float() / 255.0,
+                              torch.from_numpy(small).float(), 6, 1e-4) > 0.5
+        assert np.array_equal(snap_mask(small, guide, 6, 1e-4), whole.numpy())
     flat = edge_guide(np.full((Hh, Ww, 3), 0.5, np.float32), np.full((Hh, Ww, 3), 0.5, np.float32))
     assert iou(snap_mask(wide, flat, 6, 1e-4), wide) > 0.9
     assert ChangeConfig.preset("cpu").fusion.snap_radius == 0.02 == ChangeConfig.preset("gpu").fusion.snap_radius

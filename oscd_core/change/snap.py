@@ -70,13 +70,14 @@ def guided_filter(guide: torch.Tensor, p: torch.Tensor, radius: int, eps: float,
 
 def snap_mask(mask: np.ndarray, guide: torch.Tensor, radius: int, eps: float, subsample: int = 1) -> np.ndarray:
     """`mask` (H×W bool) with its boundary snapped to the edges of `guide` (`edge_guide`, H·W·6
-    uint8). Only the mask's bounding box grown by 2·radius + 2 is filtered: every pixel outside it
-    has an all-empty window, so the result there is empty as it would be over the whole frame."""
+    uint8). Only the mask's bounding box, grown by what the two windows, the shrinking and the
+    enlarging reach (2·radius + 3·subsample + 2 px), is filtered: the filter is 0 at every pixel
+    outside it, so without subsampling the result is the whole frame's exactly."""
     if radius <= 0 or not mask.any():
         return mask
     H, W = mask.shape
     ys, xs = np.nonzero(mask.any(1))[0], np.nonzero(mask.any(0))[0]
-    m = 2 * radius + 2
+    m = 2 * radius + 3 * subsample + 2
     y0, y1 = max(0, ys[0] - m), min(H, ys[-1] + m + 1)
     x0, x1 = max(0, xs[0] - m), min(W, xs[-1] + m + 1)
     g = guide.reshape(H, W, -1)[y0:y1, x0:x1].permute(2, 0, 1).float() / 255.0
