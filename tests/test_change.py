@@ -446,6 +446,8 @@ def test_snapped_masks_follow_the_outline_in_the_frame_or_in_the_render():
 
 
 def test_a_view_with_a_guide_gets_its_mask_snapped(wall_state):
+    """The frame shows the changed square 2 px smaller than the cue does: with the view's guide,
+    its mask moves onto the frame's outline; without one it is as before."""
     from oscd_core.change.snap import snap_mask
 
     g, cams, cues = wall_state
@@ -453,12 +455,17 @@ def test_a_view_with_a_guide_gets_its_mask_snapped(wall_state):
     fusion.optimise(st, 60)
     plain = st.masks()                               # views without a guide: as before
     rng = np.random.default_rng(2)
+    outlines = []
     for v, (_, inside) in zip(st.views, cues):
-        img = np.repeat(np.where(inside, 0.9, 0.2)[..., None], 3, -1) + 0.02 * rng.standard_normal((H, W, 3))
+        outline = cv2.erode(inside.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+        img = np.repeat(np.where(outline, 0.9, 0.2)[..., None], 3, -1) + 0.02 * rng.standard_normal((H, W, 3))
         v.guide = torch.from_numpy((np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)).reshape(-1)
-    for i, v in enumerate(st.views):
-        r = round(0.1 * W)
-        assert np.array_equal(st.mask(i), snap_mask(plain[v.name], v.guide, r, 1e-4, subsample=max(1, r // 3)))
+        outlines.append(outline)
+    r = round(0.1 * W)
+    for i, (v, outline) in enumerate(zip(st.views, outlines)):
+        snapped = st.mask(i)
+        assert np.array_equal(snapped, snap_mask(plain[v.name], v.guide, r, 1e-4, subsample=max(1, r // 3)))
+        assert (snapped ^ outline).sum() < 0.5 * (plain[v.name] ^ outline).sum()
 
 
 # ---------------------------------------------------------------------------------------
