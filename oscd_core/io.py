@@ -26,6 +26,12 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 _NP_REPR = re.compile(r"np\.(?:float|int)\d*\(([^()]*)\)")
 
 
+def to_uint8(x: np.ndarray) -> np.ndarray:
+    """Floats in [0, 1] (clipped) → uint8 by rounding to the nearest level: the one quantisation the
+    project stores images and colours with."""
+    return np.clip(np.rint(np.asarray(x) * 255.0), 0, 255).astype(np.uint8)
+
+
 def is_image(path: str | Path) -> bool:
     """An image file by its suffix (hidden files are not images)."""
     p = Path(path)

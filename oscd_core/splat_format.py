@@ -15,13 +15,10 @@ import numpy as np
 import torch
 
 from .gaussians import Gaussians, sh_to_rgb
+from .io import to_uint8
 
 RECORD = np.dtype([("position", "<f4", 3), ("scale", "<f4", 3), ("rgba", "u1", 4), ("rotation", "u1", 4)])
 assert RECORD.itemsize == 32
-
-
-def _to_u8(x: np.ndarray) -> np.ndarray:
-    return np.clip(np.rint(x * 255.0), 0, 255).astype(np.uint8)
 
 
 def encode_splat(means: np.ndarray, scales: np.ndarray, quats: np.ndarray, rgb: np.ndarray,
@@ -41,8 +38,8 @@ def encode_splat(means: np.ndarray, scales: np.ndarray, quats: np.ndarray, rgb: 
     out = np.empty(n, RECORD)
     out["position"] = means[order]
     out["scale"] = scales[order]
-    out["rgba"][:, :3] = _to_u8(rgb[order])
-    out["rgba"][:, 3] = _to_u8(alpha[order])
+    out["rgba"][:, :3] = to_uint8(rgb[order])
+    out["rgba"][:, 3] = to_uint8(alpha[order])
     out["rotation"] = np.clip(np.rint(q[order] * 128.0 + 128.0), 0, 255).astype(np.uint8)
     return out.tobytes()
 

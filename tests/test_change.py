@@ -433,14 +433,14 @@ def test_snapped_masks_follow_the_outline_in_the_frame_or_in_the_render():
         for sub in (1, 2):
             assert iou(snap_mask(wide, guide, 6, 1e-4, subsample=sub), square) > 0.85 > 0.7 > iou(wide, square)
             assert iou(snap_mask(narrow, guide, 6, 1e-4, subsample=sub), square) > iou(narrow, square) + 0.04
-        assert not snap_mask(np.zeros((Hh, Ww), bool), guide, 6, 1e-4).any()
+        assert not snap_mask(np.zeros((Hh, Ww), bool), guide, 6, 1e-4, subsample=1).any()
         small = np.zeros((Hh, Ww), bool)
         small[20:30, 30:40] = True                   # the bounding box alone is filtered: same result
         whole = guided_filter(guide.reshape(Hh, Ww, 6).permute(2, 0, 1).float() / 255.0,
                               torch.from_numpy(small).float(), 6, 1e-4) > 0.5
-        assert np.array_equal(snap_mask(small, guide, 6, 1e-4), whole.numpy())
+        assert np.array_equal(snap_mask(small, guide, 6, 1e-4, subsample=1), whole.numpy())
     flat = edge_guide(np.full((Hh, Ww, 3), 0.5, np.float32), np.full((Hh, Ww, 3), 0.5, np.float32))
-    assert iou(snap_mask(wide, flat, 6, 1e-4), wide) > 0.9
+    assert iou(snap_mask(wide, flat, 6, 1e-4, subsample=1), wide) > 0.9
     assert ChangeConfig.preset("cpu").fusion.snap_radius == 0.02 == ChangeConfig.preset("gpu").fusion.snap_radius
     assert ChangeConfig.preset("paper").fusion.snap_radius == 0.0
 
@@ -464,7 +464,7 @@ def test_a_view_with_a_guide_gets_its_mask_snapped(wall_state):
     r = round(0.1 * W)
     for i, (v, outline) in enumerate(zip(st.views, outlines)):
         snapped = st.mask(i)
-        assert np.array_equal(snapped, snap_mask(plain[v.name], v.guide, r, 1e-4, subsample=max(1, r // 3)))
+        assert np.array_equal(snapped, snap_mask(plain[v.name], v.guide, r, 1e-4))
         assert (snapped ^ outline).sum() < 0.5 * (plain[v.name] ^ outline).sum()
 
 

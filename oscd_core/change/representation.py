@@ -328,7 +328,7 @@ class ChangeState:
                                      self.config.support_share * mask.size)
         if self.config.snap_radius > 0 and v.guide.numel():
             r = max(1, round(self.config.snap_radius * max(v.height, v.width)))
-            mask = snap_mask(mask, v.guide, r, self.config.snap_eps, subsample=max(1, r // 3))
+            mask = snap_mask(mask, v.guide, r, self.config.snap_eps)
             if observed is not None:
                 mask &= observed
         return mask

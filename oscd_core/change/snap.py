@@ -15,11 +15,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..io import to_uint8
+
 
 def edge_guide(image: np.ndarray, render: np.ndarray) -> torch.Tensor:
     """The guide of one view: frame and render (H×W×3 floats in [0, 1]) as H·W·6 uint8."""
     g = np.concatenate([np.asarray(image, np.float32)[..., :3], np.asarray(render, np.float32)[..., :3]], -1)
-    return torch.from_numpy(np.ascontiguousarray((np.clip(g, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8))).reshape(-1)
+    return torch.from_numpy(np.ascontiguousarray(to_uint8(g))).reshape(-1)
 
 
 def _box(x: torch.Tensor, r: int) -> torch.Tensor:
@@ -68,13 +70,16 @@ def guided_filter(guide: torch.Tensor, p: torch.Tensor, radius: int, eps: float,
     return (ab[:C] * full).sum(0) + ab[C]
 
 
-def snap_mask(mask: np.ndarray, guide: torch.Tensor, radius: int, eps: float, subsample: int = 1) -> np.ndarray:
+def snap_mask(mask: np.ndarray, guide: torch.Tensor, radius: int, eps: float,
+              subsample: int | None = None) -> np.ndarray:
     """`mask` (H×W bool) with its boundary snapped to the edges of `guide` (`edge_guide`, H·W·6
-    uint8). Only the mask's bounding box, grown by what the two windows, the shrinking and the
-    enlarging reach (2·radius + 3·subsample + 2 px), is filtered: the filter is 0 at every pixel
-    outside it, so without subsampling the result is the whole frame's exactly."""
+    uint8); `subsample` of the fast filter, by default radius // 3 (at least 1). Only the mask's
+    bounding box, grown by what the two windows, the shrinking and the enlarging reach
+    (2·radius + 3·subsample + 2 px), is filtered: the filter is 0 at every pixel outside it, so
+    without subsampling the result is the whole frame's exactly."""
     if radius <= 0 or not mask.any():
         return mask
+    subsample = max(1, radius // 3) if subsample is None else subsample
     H, W = mask.shape
     ys, xs = np.nonzero(mask.any(1))[0], np.nonzero(mask.any(0))[0]
     m = 2 * radius + 3 * subsample + 2

@@ -26,6 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from ..camera import Camera, fit_plane, write_colmap_text
 from ..errors import InputError
+from ..io import to_uint8
 from .generate import MANIFEST, write_site_atomically
 from .inject_capture import Capture, load_capture, scene_depths
 from .inject_geometry import (ObjectView, SurfaceFrame, backproject_map, frame_from_normal,
@@ -128,12 +129,12 @@ def _inject(cap: Capture, depths: dict[str, np.ndarray], depth_info: dict, seed:
         d.mkdir(parents=True, exist_ok=True)
     for n in cap.reference:
         img = _composite(cap.images[n], n, [c for c in changes if c.doc["kind"] == "removed"], cap, depths, cfg)
-        _png(ref_dir / "images" / f"{n}.png", _to_u8(img))
+        _png(ref_dir / "images" / f"{n}.png", to_uint8(img))
     jit_rng = np.random.default_rng([seed, 12, 2])
     for n in cap.inference:
         img = _composite(cap.images[n], n, [c for c in changes if c.doc["kind"] != "removed"], cap, depths, cfg)
         img = _jitter(img, cfg.jitter, jit_rng)
-        _png(inf_dir / "images" / f"{n}.png", _to_u8(img))
+        _png(inf_dir / "images" / f"{n}.png", to_uint8(img))
         mask = np.zeros(depths[n].shape, bool)
         for c in changes:
             if n in c.objects:
@@ -430,8 +431,6 @@ def _distractor_docs(cfg: InjectConfig) -> list[dict]:
     return d
 
 
-def _to_u8(img: np.ndarray) -> np.ndarray:
-    return np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
 
 
 def _png(path: Path, arr: np.ndarray) -> None:

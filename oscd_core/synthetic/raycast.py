@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from ..camera import Camera
+from ..io import to_uint8
 from .scene import Material, Primitive, SiteState
 from .textures import TextureBank
 
@@ -497,7 +498,7 @@ def expose(linear: np.ndarray, illum: Illumination, rng: np.random.Generator | N
     x = np.clip(x, 0.0, 1.0) ** (illum.gamma / 2.2)
     if illum.noise_sigma > 0 and rng is not None:
         x = x + rng.normal(0.0, illum.noise_sigma, x.shape).astype(np.float32)
-    return np.clip(np.round(x * 255.0), 0, 255).astype(np.uint8)
+    return to_uint8(x)
 
 
 def change_mask(pre: SiteState, post: SiteState, cam: Camera, changed: set[int] | None = None,
