@@ -153,16 +153,27 @@ def test_sparse_path_matches_autograd_rasteriser(wall_state):
 
 
 def test_online_render_backends_give_the_same_views(wall_state):
+    """The numba and torch renders of R_ref give the same view; with `render_stop` (the cpu
+    preset) the numba one keeps W_view and its colour moves by less than min_weight."""
     g, cams, _ = wall_state
-    cfg = ChangeConfig.preset("cpu")
+    cfg = ChangeConfig.preset("cpu", {"fusion.render_stop": False})
     a = OnlineDetector(g, None, cfg.model_copy(update={"render_backend": "numba"}))
     b = OnlineDetector(g, None, cfg.model_copy(update={"render_backend": "torch"}))
+    stop = OnlineDetector(g, None, ChangeConfig.preset("cpu"))
+    assert stop.config.fusion.render_stop and stop.config.render_backend == "numba"
+    n_moved = 0
     for cam in cams:
         (ra, va), (rb, vb) = a.render_reference(cam, 1e-3), b.render_reference(cam, 1e-3)
         assert np.abs(ra - rb).max() <= 1e-5 and va.nnz == vb.nnz > 1000
         for k in ("crow", "col", "crow_t", "col_t"):
             assert torch.equal(getattr(va, k).long(), getattr(vb, k).long()), k
         assert (va.val - vb.val).abs().max() <= 1e-6 and (va.val_t - vb.val_t).abs().max() <= 1e-6
+        rs, vs = stop.render_reference(cam, 1e-3)
+        for k in ("crow", "col", "val", "crow_t", "col_t", "val_t"):
+            assert torch.equal(getattr(vs, k), getattr(va, k)), k
+        assert np.abs(rs - ra).max() < 1e-3
+        n_moved += int((rs != ra).any())
+    assert n_moved > 0        # the stop did drop contributions in this scene
 
 
 def test_regulariser_prevents_all_changed(wall_state):
@@ -506,6 +517,22 @@ def test_feature_cue_compares_the_frame_relit_so_a_shadow_is_not_new_texture():
     gain = lit_t / _to_chw(frame)[0].clamp_min(1e-6)
     ok = (_to_chw(frame)[0].min(0).values > 0.05) & (lit_t.max(0).values < 1.0)
     assert float((gain[0] - gain[1])[ok].abs().max()) < 1e-4 and float((gain[0] - gain[2])[ok].abs().max()) < 1e-4
+
+
+@pytest.mark.parametrize("shape, window, sigma", [((1, 15, 240, 320), 11, 1.5), ((1, 2, 60, 80), 49, 8.0),
+                                                   ((1, 1, 4, 13), 11, 1.5), ((1, 3, 31, 17), 7, 0.8)])
+def test_cue_blur_matches_kornia(shape, window, sigma):
+    """The cues' Gaussian window (OpenCV, plane by plane) is kornia's reflect-border blur."""
+    import kornia
+
+    from oscd_core.change.cues import _blur
+
+    x = torch.rand(shape, generator=torch.Generator().manual_seed(window))
+    if min(shape[-2:]) > window // 2:             # kornia's reflect padding needs pad < size
+        ref = kornia.filters.gaussian_blur2d(x, (window, window), (sigma, sigma), border_type="reflect")
+        assert (_blur(x, window, sigma) - ref).abs().max() <= 2e-6
+    else:                                         # smaller images: a flat one stays flat
+        assert torch.allclose(_blur(torch.full(shape, 0.3), window, sigma), torch.tensor(0.3), atol=1e-6)
 
 
 def test_cues_normalised_and_localised():

@@ -153,6 +153,30 @@ def test_numba_csr_weights_and_transpose():
     assert ((W @ colors).reshape(30, 40, 3) - ref.color).abs().max() <= 1e-5
 
 
+def test_numba_render_stop_keeps_the_weights_and_bounds_the_colour():
+    """A pixel that stops once T < min_weight drops only weights below min_weight: W_view is the
+    same arrays, the render loses < min_weight × the largest colour, and fewer pairs are composited."""
+    from oscd_core.render.numba_backend import _Tiles, render_with_weights
+    from oscd_core.render.projection import project
+
+    g = random_scene(400, 12, degree=0, opaque=True, spread=0.3)
+    cam = camera(40, 30)
+    colors = torch.rand(len(g), 3)
+    for min_weight in (1e-3, 3e-3, 1e-2):
+        rgb, csr = render_with_weights(g, cam, colors, min_weight)
+        rgb_s, csr_s = render_with_weights(g, cam, colors, min_weight, t_stop=min_weight)
+        for a, b in ((csr.crow, csr_s.crow), (csr.col, csr_s.col), (csr.val, csr_s.val)):
+            assert np.array_equal(a, b), min_weight
+        diff = (rgb - rgb_s).abs().max()
+        assert 0 < diff < min_weight * colors.max(), min_weight
+        assert (rgb_s <= rgb + 1e-7).all()          # only contributions are dropped
+    proj = project(g, cam, 0, colors)
+    tiles = _Tiles(proj, 40, 30)
+    args = (proj.color.float().contiguous().numpy(), proj.depth.float().contiguous().numpy(), 3e-3, True)
+    n_full, n_stop = tiles.forward(*args)[6], tiles.forward(*args, 3e-3)[6]
+    assert n_stop < 0.9 * n_full
+
+
 def test_numba_csr_transpose_is_the_same_for_any_number_of_row_blocks():
     from oscd_core.render.numba_backend import _csr_transpose
 

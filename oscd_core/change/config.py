@@ -174,6 +174,11 @@ class FusionConfig(BaseModel):
                               "83 % of the entries at 1e-3 (0.7 % of the weight), so the fusion steps, the "
                               "render's export and a view's bytes shrink by a sixth at the same F1 (dev and real "
                               "suites, README)")
+    render_stop: bool = Field(False, description="the online (numba) render stops compositing a pixel once its "
+                              "transmittance is below min_weight: every later weight would be dropped from W_view "
+                              "anyway (w = α·T < T), so W_view is the same and the render's colour changes by less "
+                              "than min_weight; a quarter fewer (pixel, Gaussian) pairs on the dev scenes (on in "
+                              "cpu/gpu, off in paper, which composites to the 3DGS rule)")
     split_min_fraction: float = Field(0.0, ge=0.0, le=0.5, description="online densification in weight space "
                                       "(`change.densify`): once per frame a change Gaussian is split in two when at "
                                       "least this share of its weight mass in the current frame lies on pixels "
@@ -296,8 +301,8 @@ PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "offline_steps": 300
                 "refine_block_views": 0}
 #: this project's masks and refinement (chosen on the dev and real suites together, README)
 OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "refine_steps": None, "refine_steps_per_view": 25,
-              "offline_steps": None, "min_weight": 3e-3, "min_reference_alpha": 0.2, "project_values": True,
-              "support_cue": 0.9, "max_value": 1.0, "snap_radius": 0.02}
+              "offline_steps": None, "min_weight": 3e-3, "render_stop": True, "min_reference_alpha": 0.2,
+              "project_values": True, "support_cue": 0.9, "max_value": 1.0, "snap_radius": 0.02}
 
 CHANGE_PRESETS: dict[str, dict] = {
     # 2-core CPU (the default): frames up to 640 px (the 320x240 dev suite at full size), the

@@ -137,6 +137,8 @@ class OnlineDetector:
         self.renders: dict[str, np.ndarray] = {}  # R_ref at each frame's pose, kept when keep_views
         self._sh_degree = self.gaussians.sh_degree
         self._use_numba = self.config.render_backend == "numba"
+        with torch.no_grad():     # R_ref is frozen during the round: its covariances once, not per frame
+            self._cov3d = self.gaussians.covariances() if self._use_numba else None
         # the localiser's XFeat pass gives the frame's dense map when the cue uses the same one
         c, p = self.config.cues, self.config.pose
         self._reuse_dense = (c.feature == "xfeat" and c.feature_upsample == 1.0 and c.feature_relight_sigma == 0
@@ -160,7 +162,8 @@ class OnlineDetector:
         if self._use_numba:
             from ..render.numba_backend import render_with_weights
 
-            rgb, csr = render_with_weights(self.gaussians, camera, colors, min_weight)
+            t_stop = min_weight if self.config.fusion.render_stop else 0.0
+            rgb, csr = render_with_weights(self.gaussians, camera, colors, min_weight, t_stop=t_stop, cov3d=self._cov3d)
             return rgb.clamp(0, 1).numpy(), ChangeView.from_csr("", camera, torch.zeros(0), csr)
         bw = blend_weights(self.gaussians, camera, min_weight=0.0, backend="torch")
         rgb = bw.render(colors).clamp(0, 1).numpy()

@@ -126,11 +126,12 @@ if numba is not None:
     @njit(cache=True)
     def _tile_forward(t, starts, lists, geom, x0, x1, y0, y1, cx, cy, k, color, depth, width, height, tiles_x,
                       min_weight, out_color, out_alpha, out_depth, counts, t_final, last, visible,
-                      with_weights, cap, buf_g, buf_w, buf_li):
+                      with_weights, cap, buf_g, buf_w, buf_li, t_stop):
         """Composite one tile front to back, Gaussian by Gaussian over its box: colour/alpha/
         depth, final transmittance, the last contributing list entry per pixel, `visible`;
         with `with_weights`, every weight ≥ min_weight goes to the tile's buffer (from
-        cap[t]: Gaussian, weight, pixel within the tile) and counts[p] counts them."""
+        cap[t]: Gaussian, weight, pixel within the tile) and counts[p] counts them. A pixel
+        also stops once its transmittance is below `t_stop` (0: only the 3DGS rule)."""
         tx0, ty0, tw, th = _tile_rect(t, tiles_x, width, height)
         T = np.ones(TILE * TILE, np.float64)
         done = np.zeros(TILE * TILE, np.bool_)
@@ -139,42 +140,53 @@ if numba is not None:
         C = color.shape[1]
         n_pairs = 0
         q = cap[t]
+        k0, k1, k2 = k[0], k[1], k[2]
         for j in range(starts[t], starts[t + 1]):
             if n_done == n_px:
                 break
             g = lists[j]
             mx, my, a, b, c, op = geom[g, 0], geom[g, 1], geom[g, 2], geom[g, 3], geom[g, 4], geom[g, 5]
-            skip, span, r2, det, inv_a, xa, xb = _span_terms(a, b, c, op, k[1], x0[g], x1[g], tx0, tw)
+            skip, span, r2, det, inv_a, xa, xb = _span_terms(a, b, c, op, k1, x0[g], x1[g], tx0, tw)
             if skip:
                 continue
             for y in range(max(y0[g], ty0), min(y1[g], ty0 + th - 1) + 1):
                 dy = cy[y] - my
                 xs, xe = _row_span(span, r2, det, inv_a, a, b, mx, dy, xa, xb)
+                row = (y - ty0) * TILE - tx0
                 for x in range(xs, xe + 1):
-                    li = (y - ty0) * TILE + (x - tx0)
+                    li = row + x
                     if done[li]:
                         continue
                     dx = cx[x] - mx
-                    power = k[0] * (a * dx * dx + c * dy * dy) - b * dx * dy
+                    power = k0 * (a * dx * dx + c * dy * dy) - b * dx * dy
                     if power > 0:
                         continue
                     araw = op * np.exp(power)
-                    if araw < k[1]:
+                    if araw < k1:
                         continue
-                    alpha = min(araw, k[2])
-                    test_t = T[li] * (1.0 - np.float64(alpha))
+                    alpha = min(araw, k2)
+                    t_before = T[li]
+                    test_t = t_before * (1.0 - np.float64(alpha))
                     if test_t < T_MIN:
                         done[li] = True
                         n_done += 1
                         continue
-                    w = np.float64(alpha) * T[li]
+                    w = np.float64(alpha) * t_before
                     T[li] = test_t
+                    if test_t < t_stop:
+                        done[li] = True
+                        n_done += 1
                     p = y * width + x
                     n_pairs += 1
                     visible[g] = True
                     last[p] = j
-                    for ch in range(C):
-                        out_color[p, ch] += w * color[g, ch]
+                    if C == 3:
+                        out_color[p, 0] += w * color[g, 0]
+                        out_color[p, 1] += w * color[g, 1]
+                        out_color[p, 2] += w * color[g, 2]
+                    else:
+                        for ch in range(C):
+                            out_color[p, ch] += w * color[g, ch]
                     out_alpha[p] += w
                     out_depth[p] += w * depth[g]
                     if with_weights and w >= min_weight:
@@ -191,29 +203,34 @@ if numba is not None:
     @njit(parallel=True, cache=True, nogil=True)
     def _forward(starts, lists, geom, x0, x1, y0, y1, cx, cy, k, color, depth, width, height, tiles_x, min_weight,
                  out_color, out_alpha, out_depth, counts, t_final, last, visible, with_weights, cap, buf_g, buf_w,
-                 buf_li, used):
+                 buf_li, used, t_stop):
         n_t = starts.shape[0] - 1
         pairs = np.zeros(n_t, np.int64)
         for t in prange(n_t):
             pairs[t], used[t] = _tile_forward(t, starts, lists, geom, x0, x1, y0, y1, cx, cy, k, color, depth, width,
                                               height, tiles_x, min_weight, out_color, out_alpha, out_depth, counts,
-                                              t_final, last, visible, with_weights, cap, buf_g, buf_w, buf_li)
+                                              t_final, last, visible, with_weights, cap, buf_g, buf_w, buf_li,
+                                              t_stop)
         return pairs.sum()
 
     @njit(parallel=True, cache=True, nogil=True)
     def _scatter(cap, used, buf_g, buf_w, buf_li, crow, width, tiles_x, out_g, out_w):
         """Tile buffers → CSR arrays of W (rows = pixels), depth order kept in every row."""
+        height = (crow.shape[0] - 1) // width
         for t in prange(cap.shape[0] - 1):
             tx0 = (t % tiles_x) * TILE
             ty0 = (t // tiles_x) * TILE
-            cursor = np.zeros(TILE * TILE, np.int64)
+            cursor = np.zeros(TILE * TILE, np.int64)     # next slot of every pixel of the tile
+            for li in range(TILE * TILE):
+                y, x = ty0 + li // TILE, tx0 + li % TILE
+                if y < height and x < width:
+                    cursor[li] = crow[y * width + x]
             for q in range(cap[t], cap[t] + used[t]):
                 li = buf_li[q]
-                p = (ty0 + li // TILE) * width + tx0 + li % TILE
-                z = crow[p] + cursor[li]
+                z = cursor[li]
                 out_g[z] = buf_g[q]
                 out_w[z] = buf_w[q]
-                cursor[li] += 1
+                cursor[li] = z + 1
 
     @njit(cache=True)
     def _tile_backward(t, starts, lists, geom, x0, x1, y0, y1, cx, cy, k, color, depth, width, height, tiles_x,
@@ -363,9 +380,12 @@ class _Tiles:
     def args(self):
         return (self.starts, self.lists, self.geom, *self.boxes, self.cx, self.cy, self.k)
 
-    def forward(self, color: np.ndarray, depth: np.ndarray, min_weight: float = 0.0, with_weights: bool = False):
+    def forward(self, color: np.ndarray, depth: np.ndarray, min_weight: float = 0.0, with_weights: bool = False,
+                t_stop: float = 0.0):
         """One pass: colour P×C, alpha, depth (float64), final transmittance, last list entry
-        per pixel, visible, n_pairs, and (with `with_weights`) the CSR arrays of W."""
+        per pixel, visible, n_pairs, and (with `with_weights`) the CSR arrays of W. `t_stop`: a
+        pixel stops once its transmittance is below it (0: the 3DGS rule alone); the backward
+        pass assumes 0."""
         W, H = self.width, self.height
         P, C, N = W * H, color.shape[1], color.shape[0]
         out_color = np.zeros((P, C), np.float64)
@@ -380,7 +400,7 @@ class _Tiles:
         used = np.zeros(len(self.cap) - 1, np.int64)
         n_pairs = _forward(*self.args(), color, depth, W, H, self.tiles_x, float(max(min_weight, 0.0)), out_color,
                            out_alpha, out_depth, counts, t_final, last, visible, with_weights, self.cap, buf_g, buf_w,
-                           buf_li, used)
+                           buf_li, used, float(t_stop))
         csr = None
         if with_weights:
             crow = np.zeros(P + 1, np.int64)
@@ -445,14 +465,19 @@ def rasterize_numba(gaussians: Gaussians, camera: Camera, sh_degree: int | None 
 
 
 def render_with_weights(gaussians: Gaussians, camera: Camera, colors: torch.Tensor, min_weight: float = 0.0,
-                        near: float = 0.01) -> tuple[torch.Tensor, "WeightsCSR"]:
-    """One forward pass giving the H×W×C render of `colors` (N×C) and W_view as CSR."""
+                        near: float = 0.01, t_stop: float = 0.0, cov3d: torch.Tensor | None = None
+                        ) -> tuple[torch.Tensor, "WeightsCSR"]:
+    """One forward pass giving the H×W×C render of `colors` (N×C) and W_view as CSR. With
+    `t_stop` > 0 a pixel stops compositing once its transmittance is below it: with t_stop ≤
+    min_weight every weight dropped that way is below min_weight (w = α·T < T), so W is the
+    same, and each channel of the render loses less than t_stop × its largest colour. `cov3d`:
+    `gaussians.covariances()` when the caller keeps them."""
     with torch.no_grad():
-        proj = project(gaussians, camera, 0, colors, near)
+        proj = project(gaussians, camera, 0, colors, near, cov3d)
         W, H = camera.width, camera.height
         tiles = _Tiles(proj, W, H)
         col, *_, (crow, g, w) = tiles.forward(proj.color.float().contiguous().numpy(),
-                                              proj.depth.float().contiguous().numpy(), min_weight, True)
+                                              proj.depth.float().contiguous().numpy(), min_weight, True, t_stop)
     return (torch.from_numpy(col.astype(np.float32)).reshape(H, W, -1),
             WeightsCSR(crow, g, w, H, W, len(gaussians)))
 

@@ -44,8 +44,11 @@ def camera_tensors(camera: Camera, device, dtype) -> tuple[torch.Tensor, torch.T
 
 
 def project(gaussians: Gaussians, camera: Camera, sh_degree: int | None = None,
-            override_color: torch.Tensor | None = None, near: float = 0.01) -> Projected:
-    """Project every Gaussian into `camera` (differentiable in all parameters)."""
+            override_color: torch.Tensor | None = None, near: float = 0.01,
+            cov3d: torch.Tensor | None = None) -> Projected:
+    """Project every Gaussian into `camera` (differentiable in all parameters). `cov3d`: the
+    world-space covariances when already computed (`Gaussians.covariances()`; frozen geometry
+    rendered at many poses computes them once)."""
     dtype, device = gaussians.means.dtype, gaussians.means.device
     R, t, center = camera_tensors(camera, device, dtype)
     p = gaussians.means @ R.T + t
@@ -66,7 +69,8 @@ def project(gaussians: Gaussians, camera: Camera, sh_degree: int | None = None,
         torch.stack([zero, camera.fy / zs, -camera.fy * yc / (zs * zs)], -1),
     ], 1)                                            # N×2×3
     T = J @ R                                        # N×2×3
-    cov3d = gaussians.covariances()
+    if cov3d is None:
+        cov3d = gaussians.covariances()
     cov = T @ cov3d @ T.transpose(1, 2)              # N×2×2
     cxx = cov[:, 0, 0] + DILATION
     cxy = cov[:, 0, 1]
