@@ -363,8 +363,10 @@ class _Tiles:
         numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
         with torch.no_grad():
             x0, x1, y0, y1, ok = pixel_boxes(proj, width, height)
-            idx = torch.nonzero(ok).squeeze(1)
-            order = idx[torch.argsort(proj.depth.detach()[idx], stable=True)].to(torch.int32).cpu().numpy()
+            idx = torch.nonzero(ok).squeeze(1).cpu().numpy()
+            # a stable sort has one answer; numpy's is about twice as fast as torch's on the CPU
+            depth = proj.depth.detach().cpu().numpy()[idx]
+            order = idx[np.argsort(depth, kind="stable")].astype(np.int32)
             self.boxes = tuple(torch.where(ok, v, torch.zeros_like(v)).to(torch.int32).cpu().numpy()
                                for v in (x0, x1, y0, y1))
             self.geom = torch.cat([proj.means2d, proj.conic, proj.opacity[:, None]], 1).detach().cpu() \
