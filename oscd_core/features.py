@@ -148,8 +148,9 @@ def fold_batchnorm(module: torch.nn.Module) -> torch.nn.Module:
 def xfeat_nms(x: torch.Tensor, threshold: float = 0.05, kernel_size: int = 5) -> torch.Tensor:
     """XFeat's keypoint NMS (pixels equal to the maximum of their kernel_size² window and above
     `threshold`, as B×N×2 (x, y), zero-padded), with the window maximum by OpenCV's dilation on
-    the CPU: the same maxima as the package's torch max-pool, which takes 5–13 ms a 320×240
-    heatmap on one CPU thread against < 1 ms. Other devices keep the max-pool."""
+    the CPU: the same maxima as the package's torch max-pool, which took 5–13 ms for a 320×240
+    heatmap on one CPU thread (89 ms at 640×480, where the dilation took under 3 ms). Other
+    devices keep the max-pool."""
     if x.device.type != "cpu":
         pad = kernel_size // 2
         local_max = torch.nn.functional.max_pool2d(x, kernel_size, stride=1, padding=pad)

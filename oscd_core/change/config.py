@@ -177,8 +177,8 @@ class FusionConfig(BaseModel):
     render_stop: bool = Field(False, description="the online (numba) render stops compositing a pixel once its "
                               "transmittance is below min_weight: every later weight would be dropped from W_view "
                               "anyway (w = α·T < T), so W_view is the same and the render's colour changes by less "
-                              "than min_weight; a quarter fewer (pixel, Gaussian) pairs on the dev scenes (on in "
-                              "cpu/gpu, off in paper, which composites to the 3DGS rule)")
+                              "than min_weight × the largest colour; on dev s11 26 % of the kernel's (pixel, Gaussian) visits "
+                              "came after that point (on in cpu/gpu, off in paper, which composites to the 3DGS rule)")
     split_min_fraction: float = Field(0.0, ge=0.0, le=0.5, description="online densification in weight space "
                                       "(`change.densify`): once per frame a change Gaussian is split in two when at "
                                       "least this share of its weight mass in the current frame lies on pixels "
