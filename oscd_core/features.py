@@ -146,26 +146,21 @@ def fold_batchnorm(module: torch.nn.Module) -> torch.nn.Module:
 
 
 def xfeat_nms(x: torch.Tensor, threshold: float = 0.05, kernel_size: int = 5) -> torch.Tensor:
-    """XFeat's keypoint NMS (pixels equal to the maximum of their kernel_size² window and above
-    `threshold`, as B×N×2 (x, y), zero-padded), with the window maximum by OpenCV's dilation on
-    the CPU: the same maxima as the package's torch max-pool, which took 5–13 ms for a 320×240
-    heatmap on one CPU thread (89 ms at 640×480, where the dilation took under 3 ms). Other
-    devices keep the max-pool."""
-    if x.device.type != "cpu":
-        pad = kernel_size // 2
-        local_max = torch.nn.functional.max_pool2d(x, kernel_size, stride=1, padding=pad)
-        found = [k.nonzero()[..., 1:].flip(-1) for k in (x == local_max) & (x > threshold)]
-    else:
-        import cv2
+    """XFeat's keypoint NMS on the CPU (pixels equal to the maximum of their kernel_size² window
+    and above `threshold`, as B×N×2 (x, y), zero-padded), with the window maximum by OpenCV's
+    dilation: the same maxima as the package's torch max-pool, which took 5–13 ms for a 320×240
+    heatmap on one CPU thread (89 ms at 640×480, where the dilation took under 3 ms). On other
+    devices the package's own NMS stays (`_load_xfeat`)."""
+    import cv2
 
-        kernel = np.ones((kernel_size, kernel_size), np.uint8)
-        found = []
-        for plane in x[:, 0].float().contiguous().numpy():
-            # border: OpenCV's default for dilation is the lowest value, as max-pool's padding
-            local_max = cv2.dilate(plane, kernel)
-            yx = np.argwhere((plane == local_max) & (plane > threshold))
-            found.append(torch.from_numpy(np.ascontiguousarray(yx[:, ::-1])).long())
-    pos = torch.zeros((x.shape[0], max(len(f) for f in found), 2), dtype=torch.long, device=x.device)
+    kernel = np.ones((kernel_size, kernel_size), np.uint8)
+    found = []
+    for plane in x[:, 0].float().contiguous().numpy():
+        # border: OpenCV's default for dilation is the lowest value, as max-pool's padding
+        local_max = cv2.dilate(plane, kernel)
+        yx = np.argwhere((plane == local_max) & (plane > threshold))
+        found.append(torch.from_numpy(np.ascontiguousarray(yx[:, ::-1])).long())
+    pos = torch.zeros((x.shape[0], max(len(f) for f in found), 2), dtype=torch.long)
     for b, f in enumerate(found):
         pos[b, :len(f)] = f
     return pos
@@ -192,7 +187,8 @@ def _load_xfeat(device: torch.device):
             # oneDNN picks its channels-last kernels (24 % less time per pass on the CPU)
             fold_batchnorm(model.net.eval()).to(device, memory_format=torch.channels_last)
             model.lighterglue = None    # its LighterGlue path imports a missing module: never used here
-            model.NMS = xfeat_nms       # the same keypoints, without torch's slow CPU max-pool
+            if device.type == "cpu":    # the same keypoints, without torch's slow CPU max-pool
+                model.NMS = xfeat_nms
             _MODEL_CACHE[key] = model
             log.debug("XFeat loaded on %s", device)
         return _MODEL_CACHE[key]
