@@ -166,6 +166,23 @@ def xfeat_nms(x: torch.Tensor, threshold: float = 0.05, kernel_size: int = 5) ->
     return pos
 
 
+def xfeat_features(net: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """The first output of XFeat's network (`net(x)[0]`, B×64×H/8×W/8, the dense descriptor map)
+    without its keypoint and reliability heads, which a dense map does not need (a tenth of the
+    network's work). The same layers in the same order as the package's `forward` (tested equal)."""
+    with torch.no_grad():
+        x = net.norm(x.mean(dim=1, keepdim=True))
+    x1 = net.block1(x)
+    x2 = net.block2(x1 + net.skip1(x))
+    x3 = net.block3(x2)
+    x4 = net.block4(x3)
+    x5 = net.block5(x4)
+    size = (x3.shape[-2], x3.shape[-1])
+    x4 = torch.nn.functional.interpolate(x4, size, mode="bilinear")
+    x5 = torch.nn.functional.interpolate(x5, size, mode="bilinear")
+    return net.block_fusion(x3 + x4 + x5)
+
+
 def _load_xfeat(device: torch.device):
     """The XFeat module with its bundled weights, loaded once per device."""
     key = str(device)
@@ -257,9 +274,9 @@ class XFeatExtractor(FeatureExtractor):
         resized to multiples of 32, so h = H'/8 rounded down to a multiple of 4), L2-normalised
         per cell when `normalize`; the grid covers the whole image."""
         x, *_ = self._prepare(image)
-        x, _, _ = self.model.preprocess_tensor(x)
-        feats, _, _ = self.model.net(x)
-        return self._dense_map(feats, normalize)
+        if x.shape[-2] % 32 or x.shape[-1] % 32:   # the package resizes to multiples of 32 (else an identity)
+            x, _, _ = self.model.preprocess_tensor(x)
+        return self._dense_map(xfeat_features(self.model.net, x), normalize)
 
 
 EXTRACTORS: dict[str, type[FeatureExtractor]] = {"xfeat": XFeatExtractor}
@@ -281,6 +298,39 @@ def get_extractor(config: FeatureConfig | str | None = None) -> FeatureExtractor
     return _EXTRACTOR_CACHE[key]
 
 
+try:
+    from numba import njit
+
+    @njit(cache=True, nogil=True)
+    def _column_argmax(s):
+        """Per column of a row-major matrix the first row index of its maximum (int32): one pass
+        over the rows, each a vectorised compare and select across the columns."""
+        n, m = s.shape
+        best = s[0].copy()
+        arg = np.zeros(m, np.int32)
+        for i in range(1, n):
+            row = s[i]
+            ii = np.int32(i)
+            for j in range(m):
+                v = row[j]
+                up = v > best[j]
+                best[j] = v if up else best[j]
+                arg[j] = ii if up else arg[j]
+        return arg
+except ImportError:  # pragma: no cover - numba is a dependency
+    _column_argmax = None
+
+
+def column_argmax(sim: torch.Tensor) -> torch.Tensor:
+    """`sim.argmax(dim=0)` (the first maximum of every column, int64) of a float32 matrix
+    without NaNs. torch's dim-0 argmax strides across the rows of the matrix: for a 2048 ×
+    1800 similarity matrix it took 40 ms on one thread here, the compiled pass 5 ms (tested
+    equal, ties included)."""
+    if _column_argmax is None or sim.dtype != torch.float32 or sim.device.type != "cpu" or sim.shape[0] == 0:
+        return sim.argmax(dim=0)
+    return torch.from_numpy(_column_argmax(sim.contiguous().numpy())).long()
+
+
 def mutual_nn_matches(desc_a, desc_b, min_cossim: float = 0.82) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mutual nearest neighbours on cosine similarity of L2-normalised descriptors.
 
@@ -293,7 +343,7 @@ def mutual_nn_matches(desc_a, desc_b, min_cossim: float = 0.82) -> tuple[np.ndar
         return e, e, np.zeros(0, np.float32)
     sim = a @ b.T
     best_ab, ab = sim.max(dim=1)
-    ba = sim.argmax(dim=0)
+    ba = column_argmax(sim)
     idx_a = torch.arange(len(a))
     keep = (ba[ab] == idx_a) & (best_ab > min_cossim)
     return idx_a[keep].numpy(), ab[keep].numpy(), best_ab[keep].numpy()

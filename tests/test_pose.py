@@ -238,6 +238,43 @@ def test_xfeat_nms_finds_the_packages_keypoints():
             assert len(ref[0]) > 0 and torch.equal(xfeat_nms(x, threshold, 5), ref), (seed, threshold)
 
 
+def test_xfeat_features_are_the_networks_first_output():
+    """The dense pass without XFeat's heads gives the package network's descriptor map bit for bit."""
+    from oscd_core.features import FeatureConfig, XFeatExtractor, _load_xfeat, xfeat_features
+
+    model = _load_xfeat(torch.device("cpu"))
+    x = torch.rand(1, 3, 96, 128, generator=torch.Generator().manual_seed(0))
+    resized, _, _ = model.preprocess_tensor(x)
+    assert torch.equal(resized, x)   # a size in multiples of 32 is left as it is (`dense` skips the call)
+    with torch.inference_mode():
+        assert torch.equal(xfeat_features(model.net, x), model.net(x)[0])
+    # `dense` on an image of such a size and of another one: the package's pass, normalised per cell
+    ext = XFeatExtractor(FeatureConfig(max_side=128))
+    for h, w in ((96, 128), (90, 120)):
+        img = np.random.default_rng(h).random((h, w, 3)).astype(np.float32)
+        with torch.inference_mode():
+            x, *_ = ext._prepare(img)
+            x, _, _ = model.preprocess_tensor(x)
+            ref = torch.nn.functional.normalize(model.net(x)[0], dim=1)[0].permute(1, 2, 0)
+        assert torch.equal(ext.dense(img), ref), (h, w)
+
+
+def test_column_argmax_is_torchs_first_maximum_ties_included():
+    """The compiled column argmax (mutual NN matching) returns torch's `argmax(dim=0)`: the first
+    row of every column's maximum, with ties in a column, a single row and non-contiguous input."""
+    from oscd_core.features import column_argmax
+
+    g = torch.Generator().manual_seed(0)
+    for n, m in ((1, 7), (5, 1), (300, 257), (1024, 100)):
+        s = torch.randn(n, m, generator=g)
+        s[n // 2, :] = s.max()            # a row of the global maximum: ties everywhere but where it was
+        s = torch.round(s * 4) / 4        # many ties below the maximum too
+        assert torch.equal(column_argmax(s), s.argmax(dim=0)), (n, m)
+        assert torch.equal(column_argmax(s.T.contiguous().T), s.argmax(dim=0))
+        t = torch.randn(m, n, generator=g).T           # a transposed view
+        assert torch.equal(column_argmax(t), t.argmax(dim=0))
+
+
 def test_different_place_is_unlocalised_not_raised(room):
     rng = np.random.default_rng(99)
     other = [_texture(rng) for _ in range(6)]
