@@ -10,6 +10,7 @@ input image (pixel centres at integer + 0.5).
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 from abc import ABC, abstractmethod
@@ -166,12 +167,15 @@ def xfeat_nms(x: torch.Tensor, threshold: float = 0.05, kernel_size: int = 5) ->
     return pos
 
 
-def xfeat_features(net: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """The first output of XFeat's network (`net(x)[0]`, B×64×H/8×W/8, the dense descriptor map)
-    without its keypoint and reliability heads, which a dense map does not need (a tenth of the
-    network's work). The same layers in the same order as the package's `forward` (tested equal)."""
+def xfeat_forward(net: torch.nn.Module, x: torch.Tensor, heads: bool = True):
+    """XFeat's network pass (the package's `XFeatModel.forward`: descriptor map, keypoint logits,
+    reliability map), or with `heads=False` the descriptor map alone (B×64×H/8×W/8), which a dense
+    map needs: the two heads are a tenth of the network's work. The same layers in the same order
+    (tested equal on the CPU), except that the grayscale image is strided as channels-last: for one
+    channel that is the same memory, but the instance norm and the first convolutions then take
+    their channels-last kernels (a quarter faster here, the same values)."""
     with torch.no_grad():
-        x = net.norm(x.mean(dim=1, keepdim=True))
+        x = net.norm(x.mean(dim=1, keepdim=True).contiguous(memory_format=torch.channels_last))
     x1 = net.block1(x)
     x2 = net.block2(x1 + net.skip1(x))
     x3 = net.block3(x2)
@@ -180,7 +184,15 @@ def xfeat_features(net: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
     size = (x3.shape[-2], x3.shape[-1])
     x4 = torch.nn.functional.interpolate(x4, size, mode="bilinear")
     x5 = torch.nn.functional.interpolate(x5, size, mode="bilinear")
-    return net.block_fusion(x3 + x4 + x5)
+    feats = net.block_fusion(x3 + x4 + x5)
+    if not heads:
+        return feats
+    return feats, net.keypoint_head(net._unfold2d(x, ws=8)), net.heatmap_head(feats)
+
+
+def xfeat_features(net: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """The descriptor map of XFeat's network (`net(x)[0]`) without its heads (`xfeat_forward`)."""
+    return xfeat_forward(net, x, heads=False)
 
 
 def _load_xfeat(device: torch.device):
@@ -206,6 +218,7 @@ def _load_xfeat(device: torch.device):
             model.lighterglue = None    # its LighterGlue path imports a missing module: never used here
             if device.type == "cpu":    # the same keypoints, without torch's slow CPU max-pool
                 model.NMS = xfeat_nms
+                model.net.forward = functools.partial(xfeat_forward, model.net)   # the same outputs, faster
             _MODEL_CACHE[key] = model
             log.debug("XFeat loaded on %s", device)
         return _MODEL_CACHE[key]
