@@ -170,10 +170,11 @@ def xfeat_nms(x: torch.Tensor, threshold: float = 0.05, kernel_size: int = 5) ->
 def xfeat_forward(net: torch.nn.Module, x: torch.Tensor, heads: bool = True):
     """XFeat's network pass (the package's `XFeatModel.forward`: descriptor map, keypoint logits,
     reliability map), or with `heads=False` the descriptor map alone (B×64×H/8×W/8), which a dense
-    map needs: the two heads are a tenth of the network's work. The same layers in the same order
-    (tested equal on the CPU), except that the grayscale image is strided as channels-last: for one
-    channel that is the same memory, but the instance norm and the first convolutions then take
-    their channels-last kernels (a quarter faster here, the same values)."""
+    map needs: the two heads are about a tenth of the network's arithmetic. The same layers in the
+    same order (tested equal on the CPU), except that the grayscale image is strided as
+    channels-last: for one channel that is the same memory, but the instance norm and the first
+    convolutions then take their channels-last kernels (here the norm 2.8× and the first block a
+    quarter faster, the same values)."""
     with torch.no_grad():
         x = net.norm(x.mean(dim=1, keepdim=True).contiguous(memory_format=torch.channels_last))
     x1 = net.block1(x)

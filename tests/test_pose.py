@@ -262,7 +262,7 @@ def test_xfeat_forward_is_the_packages_network_pass():
         with torch.inference_mode():
             x, *_ = ext._prepare(img)
             x, _, _ = model.preprocess_tensor(x)
-            ref = torch.nn.functional.normalize(model.net(x)[0], dim=1)[0].permute(1, 2, 0)
+            ref = torch.nn.functional.normalize(XFeatModel.forward(model.net, x)[0], dim=1)[0].permute(1, 2, 0)
         assert torch.equal(ext.dense(img), ref), (h, w)
 
 

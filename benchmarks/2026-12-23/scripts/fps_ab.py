@@ -1,12 +1,13 @@
-"""Old (OLD=1: the base worktree) or new code: both online loops on every dev scene (cached
-references), FPS, breakdown, online (and with REFINE=1 refined) F1. One JSON per run."""
+"""Old (OLD=1: the base worktree at $BASE, default session 19's) or new code: both online loops on
+every dev scene (or the names in $SCENES, comma-separated; cached references), FPS, breakdown,
+online (and with REFINE=1 refined) F1. One JSON per run."""
 import os, sys, json, time
 if os.environ.get("OLD"):
-    sys.path.insert(0, "/work/exp/s19/base")
+    sys.path.insert(0, os.environ.get("BASE", "/work/exp/s19/base"))
 from pathlib import Path
 import numpy as np, torch
 import oscd_core
-assert oscd_core.__file__.startswith("/work/exp/s19/base" if os.environ.get("OLD") else "/work/main"), oscd_core.__file__
+assert oscd_core.__file__.startswith(os.environ.get("BASE", "/work/exp/s19/base") if os.environ.get("OLD") else "/work/main"), oscd_core.__file__
 from oscd_core.change.config import ChangeConfig
 from oscd_core.change.scene import SceneLayout
 from oscd_core.change.online import frames_from_folder
@@ -17,7 +18,8 @@ from oscd_core.synthetic import dev_suite
 out_path = sys.argv[1]
 cfg = ChangeConfig.preset("cpu")
 rows = {}
-for scene in dev_suite():
+names = os.environ.get("SCENES")
+for scene in [s for s in dev_suite() if not names or s.name in names.split(",")]:
     layout = SceneLayout.from_dir(scene, use_gt_poses=True)
     ref, index = build_reference(layout.reference_images, Path("/work/cache/bench_update") / scene.name, layout.reference_model,
                                  train="cpu", pose=cfg.pose, progress=False)
