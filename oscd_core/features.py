@@ -191,11 +191,6 @@ def xfeat_forward(net: torch.nn.Module, x: torch.Tensor, heads: bool = True):
     return feats, net.keypoint_head(net._unfold2d(x, ws=8)), net.heatmap_head(feats)
 
 
-def xfeat_features(net: torch.nn.Module, x: torch.Tensor) -> torch.Tensor:
-    """The descriptor map of XFeat's network (`net(x)[0]`) without its heads (`xfeat_forward`)."""
-    return xfeat_forward(net, x, heads=False)
-
-
 def _load_xfeat(device: torch.device):
     """The XFeat module with its bundled weights, loaded once per device."""
     key = str(device)
@@ -287,10 +282,8 @@ class XFeatExtractor(FeatureExtractor):
         """h×w×64 descriptor map of the network input XFeat detects on (the working size
         resized to multiples of 32, so h = H'/8 rounded down to a multiple of 4), L2-normalised
         per cell when `normalize`; the grid covers the whole image."""
-        x, *_ = self._prepare(image)
-        if x.shape[-2] % 32 or x.shape[-1] % 32:   # the package resizes to multiples of 32 (else an identity)
-            x, _, _ = self.model.preprocess_tensor(x)
-        return self._dense_map(xfeat_features(self.model.net, x), normalize)
+        x, *_ = self._prepare(image)   # already in multiples of 32: the package's resize would be an identity
+        return self._dense_map(xfeat_forward(self.model.net, x, heads=False), normalize)
 
 
 EXTRACTORS: dict[str, type[FeatureExtractor]] = {"xfeat": XFeatExtractor}
