@@ -193,3 +193,47 @@ def test_numba_csr_transpose_is_the_same_for_any_number_of_row_blocks():
         assert np.array_equal(crow_t, ref.crow_indices().numpy()), blocks
         assert np.array_equal(col_t, ref.col_indices().numpy()), blocks   # rows ascending in every column
         assert np.array_equal(val_t, ref.values().numpy()), blocks
+
+
+def test_numba_depth_order_is_a_stable_argsort():
+    """The radix sort of the depths' float32 bits gives the permutation of a stable sort,
+    ties (in index order) included."""
+    from oscd_core.render.numba_backend import _depth_order
+
+    rng = np.random.default_rng(5)
+    for n in (0, 1, 7, 5000):
+        d = rng.uniform(0.01, 40.0, n).astype(np.float32)
+        d[: n // 4] = d[n // 2: n // 2 + n // 4]                  # ties
+        d[n // 4: n // 3] = np.float32(1e-30) if n else d[:0]    # tiny positive values
+        idx = np.sort(rng.choice(10 * n + 1, n, replace=False)).astype(np.int32)
+        assert np.array_equal(_depth_order(d.view(np.uint32), idx), idx[np.argsort(d, kind="stable")]), n
+
+
+@pytest.mark.parametrize("eye", [(0.1, -0.2, -3.0), (0.0, 0.0, -0.4)])
+def test_numba_frozen_projection_is_torchs_and_renders_the_same(eye):
+    """`project_frozen` gives `project`'s tensors bit for bit (camera close enough that some
+    Gaussians are clamped by the Jacobian's limits or behind the near plane), and a render through
+    it (cov3d given) is the torch-projected render: the same colours and the same W_view arrays."""
+    from oscd_core.render.numba_backend import project_frozen, render_with_weights
+    from oscd_core.render.projection import pixel_boxes
+
+    g = random_scene(400, 13, degree=0, spread=0.6)
+    cam = camera(40, 30, eye)
+    colors = torch.rand(len(g), 3)
+    cov3d = g.covariances()
+    with torch.no_grad():
+        ref = project(g, cam, 0, colors, 0.01, cov3d)
+        x0, x1, y0, y1, ok = pixel_boxes(ref, 40, 30)
+    got, boxes = project_frozen(g, cam, colors, 0.01, cov3d)
+    for name in ("means2d", "depth", "conic", "cov2d", "valid"):
+        assert torch.equal(getattr(got, name), getattr(ref, name)), name
+    assert 0 < int(ok.sum()) < len(g)
+    assert np.array_equal(boxes[4], ok.numpy())
+    for a, b in zip((x0, x1, y0, y1), boxes[:4]):      # the boxes' log and sqrt may round apart: ≤ 1 px
+        assert np.abs(a.to(torch.int32).numpy()[ok.numpy()] - b[ok.numpy()]).max() <= 1
+    for min_weight, t_stop in ((0.0, 0.0), (3e-3, 3e-3)):
+        rgb_a, csr_a = render_with_weights(g, cam, colors, min_weight, t_stop=t_stop)
+        rgb_b, csr_b = render_with_weights(g, cam, colors, min_weight, t_stop=t_stop, cov3d=cov3d)
+        assert torch.equal(rgb_a, rgb_b)
+        for a, b in ((csr_a.crow, csr_b.crow), (csr_a.col, csr_b.col), (csr_a.val, csr_b.val)):
+            assert np.array_equal(a, b)

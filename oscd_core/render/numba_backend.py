@@ -24,7 +24,7 @@ import torch
 
 from ..camera import Camera
 from ..gaussians import Gaussians
-from .projection import ALPHA_MAX, ALPHA_MIN, T_MIN, Projected, pixel_boxes, project, screen_radius
+from .projection import ALPHA_MAX, ALPHA_MIN, DILATION, T_MIN, Projected, pixel_boxes, project, screen_radius
 from .types import BlendWeights, RenderOutput
 
 TILE = 16
@@ -83,6 +83,101 @@ if numba is not None:
         for t in range(n_t):
             cap[t + 1] = cap[t] + min(cap[t + 1], TILE * TILE * (counts[t + 1] - counts[t]))
         return counts, lists, cap
+
+    @njit(cache=True, nogil=True)
+    def _project_frozen(means, cov3d, opacity, R, t, f, c, lim, near, width, height, alpha_min, dilation,
+                        means2d, depth, conic, cov2d, valid, boxes):
+        """`projection.project` and `projection.pixel_boxes` without autograd, in one pass over
+        the Gaussians, in float32 with the same operations in the same order (torch's small
+        matmuls sum left to right), so the same bits: the 2D
+        means, depths, conics, 2D covariances, `valid` and the integer pixel boxes (x0, x1,
+        y0, y1; zero where not `ok`). Returns `ok`."""
+        n = means.shape[0]
+        ok = np.zeros(n, np.bool_)
+        one, half, two, zero = np.float32(1.0), np.float32(0.5), np.float32(2.0), np.float32(0.0)
+        for i in range(n):
+            pc = np.empty(3, np.float32)
+            for k in range(3):
+                pc[k] = means[i, 0] * R[k, 0] + means[i, 1] * R[k, 1] + means[i, 2] * R[k, 2] + t[k]
+            x, y, z = pc[0], pc[1], pc[2]
+            v = z > near
+            zs = z if v else one
+            mx = f[0] * x / zs + c[0]
+            my = f[1] * y / zs + c[1]
+            means2d[i, 0] = mx
+            means2d[i, 1] = my
+            depth[i] = z
+            xc = min(max(x / zs, -lim[0]), lim[0]) * zs
+            yc = min(max(y / zs, -lim[1]), lim[1]) * zs
+            zz = zs * zs
+            inv = one / zs                   # torch computes fx / zs as reciprocal(zs) · fx
+            j00, j02 = inv * f[0], -f[0] * xc / zz
+            j11, j12 = inv * f[1], -f[1] * yc / zz
+            # T = J·R (2×3), then cov = T·Σ·Tᵀ
+            t0 = np.empty(3, np.float32)
+            t1 = np.empty(3, np.float32)
+            for k in range(3):
+                t0[k] = j00 * R[0, k] + zero * R[1, k] + j02 * R[2, k]
+                t1[k] = zero * R[0, k] + j11 * R[1, k] + j12 * R[2, k]
+            a0 = np.empty(3, np.float32)
+            a1 = np.empty(3, np.float32)
+            for k in range(3):
+                a0[k] = t0[0] * cov3d[i, 0, k] + t0[1] * cov3d[i, 1, k] + t0[2] * cov3d[i, 2, k]
+                a1[k] = t1[0] * cov3d[i, 0, k] + t1[1] * cov3d[i, 1, k] + t1[2] * cov3d[i, 2, k]
+            cxx = a0[0] * t0[0] + a0[1] * t0[1] + a0[2] * t0[2] + dilation
+            cxy = a0[0] * t1[0] + a0[1] * t1[1] + a0[2] * t1[2]
+            cyy = a1[0] * t1[0] + a1[1] * t1[1] + a1[2] * t1[2] + dilation
+            det = cxx * cyy - cxy * cxy
+            v = v and det > zero
+            det_s = det if v else one
+            conic[i, 0] = cyy / det_s
+            conic[i, 1] = -cxy / det_s
+            conic[i, 2] = cxx / det_s
+            cov2d[i, 0] = cxx
+            cov2d[i, 1] = cxy
+            cov2d[i, 2] = cyy
+            o = opacity[i]
+            v = v and o >= alpha_min
+            valid[i] = v
+            r2 = two * np.log(max(o, alpha_min) / alpha_min)
+            ex = np.sqrt(r2 * max(cxx, zero))
+            ey = np.sqrt(r2 * max(cyy, zero))
+            x0 = max(np.ceil(mx - ex - half), zero)
+            x1 = min(np.floor(mx + ex - half), np.float32(width - 1))
+            y0 = max(np.ceil(my - ey - half), zero)
+            y1 = min(np.floor(my + ey - half), np.float32(height - 1))
+            good = v and np.isfinite(x0) and np.isfinite(x1) and np.isfinite(y0) and np.isfinite(y1) \
+                and x1 >= x0 and y1 >= y0
+            ok[i] = good
+            if good:
+                boxes[0, i], boxes[1, i], boxes[2, i], boxes[3, i] = int(x0), int(x1), int(y0), int(y1)
+            else:
+                boxes[0, i], boxes[1, i], boxes[2, i], boxes[3, i] = 0, 0, 0, 0
+        return ok
+
+    @njit(cache=True, nogil=True)
+    def _depth_order(keys, idx):
+        """`idx` stably sorted by `keys` (the uint32 bits of positive float32 depths, which
+        sort as the depths do): a three-pass LSD radix sort (11-bit digits), the same
+        permutation as a stable comparison sort, in linear time."""
+        n = idx.shape[0]
+        src_k, src_i = keys.copy(), idx.copy()
+        dst_k, dst_i = np.empty_like(src_k), np.empty_like(src_i)
+        for shift in (0, 11, 22):
+            start = np.zeros(2049, np.int64)
+            for q in range(n):
+                start[((src_k[q] >> shift) & 2047) + 1] += 1
+            for b in range(2048):
+                start[b + 1] += start[b]
+            for q in range(n):
+                b = (src_k[q] >> shift) & 2047
+                z = start[b]
+                dst_k[z] = src_k[q]
+                dst_i[z] = src_i[q]
+                start[b] = z + 1
+            src_k, dst_k = dst_k, src_k
+            src_i, dst_i = dst_i, src_i
+        return src_i
 
     @njit(cache=True, inline="always")
     def _tile_rect(t, tiles_x, width, height):
@@ -358,17 +453,28 @@ class _Tiles:
     """Depth order, integer pixel boxes and 16×16 tile lists of one projected view, with
     the geometry rows (mx, my, a, b, c, opacity) as numpy in the projection's dtype."""
 
-    def __init__(self, proj: Projected, width: int, height: int):
+    def __init__(self, proj: Projected, width: int, height: int, boxes: tuple | None = None):
+        """`boxes`: (x0, x1, y0, y1 as int32 numpy, zero where not ok; ok as bool numpy) when
+        already computed (`project_frozen`), else from `pixel_boxes`."""
         _require()
         numba.set_num_threads(max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)))
         with torch.no_grad():
-            x0, x1, y0, y1, ok = pixel_boxes(proj, width, height)
-            idx = torch.nonzero(ok).squeeze(1).cpu().numpy()
-            # a stable sort has one answer; numpy's is about twice as fast as torch's on the CPU
+            if boxes is None:
+                x0, x1, y0, y1, ok = pixel_boxes(proj, width, height)
+                self.boxes = tuple(torch.where(ok, v, torch.zeros_like(v)).to(torch.int32).cpu().numpy()
+                                   for v in (x0, x1, y0, y1))
+                ok = ok.cpu().numpy()
+            else:
+                *self.boxes, ok = boxes
+                self.boxes = tuple(self.boxes)
+            idx = np.flatnonzero(ok)
+            # a stable sort has one answer: numpy's is about twice as fast as torch's on the CPU,
+            # the radix sort of the depths' bits several times faster again
             depth = proj.depth.detach().cpu().numpy()[idx]
-            order = idx[np.argsort(depth, kind="stable")].astype(np.int32)
-            self.boxes = tuple(torch.where(ok, v, torch.zeros_like(v)).to(torch.int32).cpu().numpy()
-                               for v in (x0, x1, y0, y1))
+            if depth.dtype == np.float32 and (depth.size == 0 or depth.min() > 0):   # positive: bits sort as values
+                order = _depth_order(depth.view(np.uint32), idx.astype(np.int32))
+            else:
+                order = idx[np.argsort(depth, kind="stable")].astype(np.int32)
             self.geom = torch.cat([proj.means2d, proj.conic, proj.opacity[:, None]], 1).detach().cpu() \
                 .contiguous().numpy()
         dt = self.geom.dtype
@@ -473,15 +579,50 @@ def render_with_weights(gaussians: Gaussians, camera: Camera, colors: torch.Tens
     `t_stop` > 0 a pixel stops compositing once its transmittance is below it: with t_stop ≤
     min_weight every weight dropped that way is below min_weight (w = α·T < T), so W is the
     same, and each channel of the render loses less than t_stop × its largest colour. `cov3d`:
-    `gaussians.covariances()` when the caller keeps them."""
+    `gaussians.covariances()` when the caller keeps them (float32: projected by the compiled
+    `project_frozen`)."""
     with torch.no_grad():
-        proj = project(gaussians, camera, 0, colors, near, cov3d)
         W, H = camera.width, camera.height
-        tiles = _Tiles(proj, W, H)
+        if cov3d is not None and cov3d.dtype == torch.float32 and gaussians.means.dtype == torch.float32:
+            proj, boxes = project_frozen(gaussians, camera, colors, near, cov3d)
+            tiles = _Tiles(proj, W, H, boxes)
+        else:
+            proj = project(gaussians, camera, 0, colors, near, cov3d)
+            tiles = _Tiles(proj, W, H)
         col, *_, (crow, g, w) = tiles.forward(proj.color.float().contiguous().numpy(),
                                               proj.depth.float().contiguous().numpy(), min_weight, True, t_stop)
     return (torch.from_numpy(col.astype(np.float32)).reshape(H, W, -1),
             WeightsCSR(crow, g, w, H, W, len(gaussians)))
+
+
+def project_frozen(gaussians: Gaussians, camera: Camera, colors: torch.Tensor, near: float,
+                   cov3d: torch.Tensor) -> tuple[Projected, tuple]:
+    """`projection.project` (SH degree 0 with `colors`) and its pixel boxes by the compiled
+    `_project_frozen`, for float32 geometry that is not optimised (no autograd): the same
+    formulas in float32, within float32 rounding of the torch path (tested). Returns the
+    `Projected` (torch views of the numpy arrays) and the `_Tiles` boxes (x0, x1, y0, y1, ok)."""
+    _require()
+    n = len(gaussians)
+    f32 = np.float32
+    means = gaussians.means.detach().cpu().contiguous().numpy()
+    opacity = gaussians.opacities.detach()
+    opac = opacity.cpu().contiguous().numpy()
+    cov = cov3d.detach().cpu().contiguous().numpy()
+    R = np.ascontiguousarray(np.asarray(camera.R, f32))
+    t = np.ascontiguousarray(np.asarray(camera.t, f32).reshape(3))
+    f = np.array([camera.fx, camera.fy], f32)
+    c = np.array([camera.cx, camera.cy], f32)
+    lim = np.array([1.3 * camera.width / (2 * camera.fx), 1.3 * camera.height / (2 * camera.fy)], f32)
+    means2d, depth = np.empty((n, 2), f32), np.empty(n, f32)
+    conic, cov2d = np.empty((n, 3), f32), np.empty((n, 3), f32)
+    valid = np.empty(n, np.bool_)
+    boxes = np.empty((4, n), np.int32)
+    ok = _project_frozen(means, cov, opac, R, t, f, c, lim, f32(near), camera.width, camera.height, f32(ALPHA_MIN),
+                         f32(DILATION), means2d, depth, conic, cov2d, valid, boxes)
+    color = colors if colors.dim() == 2 else colors[:, None]
+    tt = torch.from_numpy
+    proj = Projected(tt(means2d), tt(depth), tt(conic), tt(cov2d), opacity, color, tt(valid))
+    return proj, (boxes[0], boxes[1], boxes[2], boxes[3], ok)
 
 
 class WeightsCSR:
