@@ -11,10 +11,12 @@ entry, then reduced serially, so no atomics and a deterministic result). Project
 SH stay in torch under autograd.
 For the online loop (METHOD.md §4) the same forward pass also emits the blending weights
 as CSR arrays of W_view (pixels × Gaussians, pixel then depth order) through per-tile
-buffers, and `csr_transpose` builds Wᵀ by a counting sort. The kernels called from Python
-release the GIL (`nogil`), so a render overlaps other threads' work (the pipelined online
-loop). Tested against the `torch`
-backend, the brute-force oracle and float64 finite differences.
+buffers, and `csr_transpose` builds Wᵀ by a counting sort; its frozen geometry (no autograd)
+is projected by a compiled pass too (`project_frozen`, the torch projection's float32 bits). The
+depth order is a radix sort of the depths' float32 bits (the stable sort's permutation). The
+kernels called from Python release the GIL (`nogil`), so a render overlaps other threads' work
+(the pipelined online loop). Tested against the `torch` backend, the brute-force oracle and
+float64 finite differences.
 """
 
 from __future__ import annotations
@@ -88,18 +90,17 @@ if numba is not None:
     def _project_frozen(means, cov3d, opacity, R, t, f, c, lim, near, width, height, alpha_min, dilation,
                         means2d, depth, conic, cov2d, valid, boxes):
         """`projection.project` and `projection.pixel_boxes` without autograd, in one pass over
-        the Gaussians, in float32 with the same operations in the same order (torch's small
-        matmuls sum left to right), so the same bits: the 2D
-        means, depths, conics, 2D covariances, `valid` and the integer pixel boxes (x0, x1,
-        y0, y1; zero where not `ok`). Returns `ok`."""
+        the Gaussians: torch's float32 operations in torch's order (its small matmuls sum left
+        to right), so the same bits. Writes the 2D means, depths, conics, 2D covariances,
+        `valid` and the integer pixel boxes (x0, x1, y0, y1; zero where not `ok`); returns `ok`."""
         n = means.shape[0]
         ok = np.zeros(n, np.bool_)
         one, half, two, zero = np.float32(1.0), np.float32(0.5), np.float32(2.0), np.float32(0.0)
         for i in range(n):
-            pc = np.empty(3, np.float32)
-            for k in range(3):
-                pc[k] = means[i, 0] * R[k, 0] + means[i, 1] * R[k, 1] + means[i, 2] * R[k, 2] + t[k]
-            x, y, z = pc[0], pc[1], pc[2]
+            m0, m1, m2 = means[i, 0], means[i, 1], means[i, 2]
+            x = m0 * R[0, 0] + m1 * R[0, 1] + m2 * R[0, 2] + t[0]
+            y = m0 * R[1, 0] + m1 * R[1, 1] + m2 * R[1, 2] + t[1]
+            z = m0 * R[2, 0] + m1 * R[2, 1] + m2 * R[2, 2] + t[2]
             v = z > near
             zs = z if v else one
             mx = f[0] * x / zs + c[0]
@@ -113,20 +114,23 @@ if numba is not None:
             inv = one / zs                   # torch computes fx / zs as reciprocal(zs) · fx
             j00, j02 = inv * f[0], -f[0] * xc / zz
             j11, j12 = inv * f[1], -f[1] * yc / zz
-            # T = J·R (2×3), then cov = T·Σ·Tᵀ
-            t0 = np.empty(3, np.float32)
-            t1 = np.empty(3, np.float32)
-            for k in range(3):
-                t0[k] = j00 * R[0, k] + zero * R[1, k] + j02 * R[2, k]
-                t1[k] = zero * R[0, k] + j11 * R[1, k] + j12 * R[2, k]
-            a0 = np.empty(3, np.float32)
-            a1 = np.empty(3, np.float32)
-            for k in range(3):
-                a0[k] = t0[0] * cov3d[i, 0, k] + t0[1] * cov3d[i, 1, k] + t0[2] * cov3d[i, 2, k]
-                a1[k] = t1[0] * cov3d[i, 0, k] + t1[1] * cov3d[i, 1, k] + t1[2] * cov3d[i, 2, k]
-            cxx = a0[0] * t0[0] + a0[1] * t0[1] + a0[2] * t0[2] + dilation
-            cxy = a0[0] * t1[0] + a0[1] * t1[1] + a0[2] * t1[2]
-            cyy = a1[0] * t1[0] + a1[1] * t1[1] + a1[2] * t1[2] + dilation
+            # T = J·R (2×3; J's zeros take part in the sums, as in the matmul), A = T·Σ, cov = A·Tᵀ
+            t00 = j00 * R[0, 0] + zero * R[1, 0] + j02 * R[2, 0]
+            t01 = j00 * R[0, 1] + zero * R[1, 1] + j02 * R[2, 1]
+            t02 = j00 * R[0, 2] + zero * R[1, 2] + j02 * R[2, 2]
+            t10 = zero * R[0, 0] + j11 * R[1, 0] + j12 * R[2, 0]
+            t11 = zero * R[0, 1] + j11 * R[1, 1] + j12 * R[2, 1]
+            t12 = zero * R[0, 2] + j11 * R[1, 2] + j12 * R[2, 2]
+            S = cov3d[i]
+            a00 = t00 * S[0, 0] + t01 * S[1, 0] + t02 * S[2, 0]
+            a01 = t00 * S[0, 1] + t01 * S[1, 1] + t02 * S[2, 1]
+            a02 = t00 * S[0, 2] + t01 * S[1, 2] + t02 * S[2, 2]
+            a10 = t10 * S[0, 0] + t11 * S[1, 0] + t12 * S[2, 0]
+            a11 = t10 * S[0, 1] + t11 * S[1, 1] + t12 * S[2, 1]
+            a12 = t10 * S[0, 2] + t11 * S[1, 2] + t12 * S[2, 2]
+            cxx = a00 * t00 + a01 * t01 + a02 * t02 + dilation
+            cxy = a00 * t10 + a01 * t11 + a02 * t12
+            cyy = a10 * t10 + a11 * t11 + a12 * t12 + dilation
             det = cxx * cyy - cxy * cxy
             v = v and det > zero
             det_s = det if v else one
@@ -598,8 +602,8 @@ def render_with_weights(gaussians: Gaussians, camera: Camera, colors: torch.Tens
 def project_frozen(gaussians: Gaussians, camera: Camera, colors: torch.Tensor, near: float,
                    cov3d: torch.Tensor) -> tuple[Projected, tuple]:
     """`projection.project` (SH degree 0 with `colors`) and its pixel boxes by the compiled
-    `_project_frozen`, for float32 geometry that is not optimised (no autograd): the same
-    formulas in float32, within float32 rounding of the torch path (tested). Returns the
+    `_project_frozen`, for float32 geometry that is not optimised (no autograd): `project`'s
+    tensors bit for bit, the boxes within a pixel where alpha < 1/255 (tested). Returns the
     `Projected` (torch views of the numpy arrays) and the `_Tiles` boxes (x0, x1, y0, y1, ok)."""
     _require()
     n = len(gaussians)
