@@ -225,6 +225,9 @@ def test_numba_frozen_projection_is_torchs_and_renders_the_same(eye):
         ref = project(g, cam, 0, colors, 0.01, cov3d)
         x0, x1, y0, y1, ok = pixel_boxes(ref, 40, 30)
     got, boxes = project_frozen(g, cam, colors, 0.01, cov3d)
+    if eye[2] > -1.0:      # the near camera: Gaussians behind the near plane, and valid ones beyond the clamp
+        u = ref.means2d[ref.valid, 0]
+        assert (ref.depth <= 0.01).any() and ((u < -0.15 * 40) | (u > 1.15 * 40)).any()
     for name in ("means2d", "depth", "conic", "cov2d", "valid"):
         assert torch.equal(getattr(got, name), getattr(ref, name)), name
     assert 0 < int(ok.sum()) < len(g)

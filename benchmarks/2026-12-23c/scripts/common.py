@@ -1,0 +1,61 @@
+"""Set-up shared by this session's side scripts: a scene's cached reference, GT inference poses and
+frames (the screens), its detector and 320×240 cameras (the render A/Bs), and the consensus step."""
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from oscd_core.change.config import ChangeConfig
+from oscd_core.change.densify import effective_render, effective_transpose
+from oscd_core.change.fusion import adam_update
+from oscd_core.change.online import OnlineDetector, frames_from_folder
+from oscd_core.change.scene import SceneLayout
+from oscd_core.eval.detect import train_config
+from oscd_core.io import load_gt_masks, read_colmap_model
+from oscd_core.recon.reference import build_reference
+
+torch.set_num_threads(1)
+
+
+def scene_setup(scene: Path) -> dict:
+    """The `cpu` preset, the cached reference (dev: /work/cache/bench_update, 1500 iterations; lund_door
+    sites: /work/cache/real_refs, 700), GT masks, GT inference poses and the frames."""
+    layout = SceneLayout.from_dir(scene, use_gt_poses=True)
+    cfg = ChangeConfig.preset("cpu")
+    real = "lund" in scene.name
+    cache = Path("/work/cache/real_refs" if real else "/work/cache/bench_update") / scene.name
+    ref, index = build_reference(layout.reference_images, cache, layout.reference_model,
+                                 train=train_config("cpu", 700) if real else "cpu", pose=cfg.pose, progress=False)
+    gt = load_gt_masks(layout.gt_masks) if layout.gt_masks is not None else None
+    model = read_colmap_model(scene / "inference_scene" / "sparse_gt")
+    poses = {Path(n).stem: c for n, c in model.cameras.items()}
+    frames = list(frames_from_folder(layout.inference_images, next(iter(poses.values()))))
+    return {"cfg": cfg, "ref": ref, "index": index, "gt": gt, "poses": poses, "frames": frames}
+
+
+def render_setup(scene: Path):
+    """(detector, its `cpu` preset, the inference GT cameras at 320×240) of a dev scene."""
+    s = scene_setup(scene)
+    cams = [c.resized(320, 240) if c.width != 320 else c for c in s["poses"].values()]
+    return OnlineDetector(s["ref"], s["index"], s["cfg"]), s["cfg"], cams
+
+
+def l2_step(s, i):
+    """One Adam step of the least-squares consensus ½·mean((m − C/2)²) at view i."""
+    cfg = s.config
+    v = s.views[i]
+    x = cfg.value_offset + cfg.value_scale * s.d
+    m = effective_render(v, x.clamp_min(0.0), s.split_matrices(i))
+    inside = (m >= 0.0) & (m <= 1.0)
+    target = (0.5 * v.cue).clamp(0.0, 1.0)
+    g_m = 2.0 * (m.clamp(0, 1) - target) * inside / m.numel()
+    g = effective_transpose(v, g_m, s.d.numel(), s.split_matrices(i)) * cfg.value_scale * (x >= 0.0)
+    adam_update(s, g)
+
+
+def run(s, k, step, seed=1):
+    """k steps per view of `step`, views drawn uniformly (own generator)."""
+    rng = np.random.default_rng(seed)
+    for i in rng.integers(0, len(s.views), size=k * len(s.views)):
+        step(s, int(i))
+    return s
