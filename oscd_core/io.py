@@ -1,6 +1,7 @@
 """Reading the project's inputs from disk: image folders, images, GT masks, COLMAP models
 (ARCHITECTURE.md, "Data on disk"), and bringing an image with its camera to a working
-size. Every stage reads through here, so there is one policy.
+size. Every stage reads through here, so there is one policy. Also the one way to write a
+folder that others may read meanwhile (a generated site, a cache entry): `write_folder_atomically`.
 
 EXIF policy: the orientation tag is NOT applied. pycolmap/COLMAP read the stored pixels
 as they are, so a photo rotated by its EXIF tag would otherwise mismatch its camera.
@@ -9,8 +10,12 @@ as they are, so a photo rotated by its EXIF tag would otherwise mismatch its cam
 from __future__ import annotations
 
 import logging
+import os
 import re
+import shutil
+import tempfile
 from pathlib import Path
+from typing import Callable, TypeVar
 
 import cv2
 import numpy as np
@@ -20,6 +25,7 @@ from .camera import Camera, ColmapModel, read_colmap_model as _read_colmap_model
 from .errors import InputError
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 #: suffixes (lower case) of the files taken as images
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -122,3 +128,27 @@ def read_colmap_model(path: str | Path, scratch: str | Path | None = None) -> Co
     model = _read_colmap_model(dst)
     model.path = path
     return model
+
+
+def write_folder_atomically(dest: str | Path, build: Callable[[Path], T],
+                            complete: Callable[[Path], bool] | None = None) -> T:
+    """`build(folder)` into a temporary sibling of `dest`, then moved to `dest` in one rename: a
+    failure or a kill never leaves a half-written `dest`, and a reader never sees one. An existing
+    `dest` is replaced, unless `complete(dest)` says it is whole: then another process finished the
+    same folder first, and it is kept (this build is dropped). Returns what `build` returned."""
+    dest = Path(dest)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.tmp-", dir=dest.parent))
+    try:
+        result = build(tmp)
+        if complete is None or not (dest.exists() and complete(dest)):
+            if dest.exists():
+                shutil.rmtree(dest)
+            try:
+                os.replace(tmp, dest)
+            except OSError:   # another writer's folder came between our check and the rename
+                if complete is None or not complete(dest):
+                    raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)   # gone after the rename; dropped otherwise
+    return result

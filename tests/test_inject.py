@@ -210,3 +210,43 @@ def test_bad_input_is_one_clear_error(crop, tmp_path, what, message, capsys):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0] and "Traceback" not in err[0]
+
+
+def test_a_killed_undistortion_or_depth_leaves_no_cache_entry(crop, tmp_path, monkeypatch):
+    """The capture's cache entries (undistorted model, depth) are written whole or not at all: a
+    run killed half-way leaves nothing that the next run, or a seed injected beside it, would read
+    as done; the next run builds them and gets what an uninterrupted run gets."""
+    import oscd_core.synthetic.inject_capture as ic
+
+    real_undistort, real_fuse = ic.undistort_colmap_model, ic.fuse_depth
+
+    def undistort_then_die(model_dir, image_dir, out_dir):
+        (Path(out_dir) / "sparse").mkdir(parents=True)    # what pycolmap has written when the kill comes
+        raise KeyboardInterrupt
+
+    cache = tmp_path / "cache"
+    monkeypatch.setattr(ic, "undistort_colmap_model", undistort_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        load_capture(crop, CFG.max_side, CFG.n_reference, cache=cache)
+    monkeypatch.setattr(ic, "undistort_colmap_model", real_undistort)
+    assert not [q for q in cache.rglob("*") if q.is_dir() and "undistorted" in q.name]
+    cap = load_capture(crop, CFG.max_side, CFG.n_reference, cache=cache)
+    assert cap.undistorted
+
+    calls = []
+
+    def fuse_then_die(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_fuse(*args, **kwargs)
+
+    monkeypatch.setattr(ic, "fuse_depth", fuse_then_die)
+    with pytest.raises(KeyboardInterrupt):
+        scene_depths(cap, cache, CFG.depth_iterations, CFG.depth_train_side)
+    monkeypatch.setattr(ic, "fuse_depth", real_fuse)
+    assert not [q for q in (cache / cap.key).iterdir() if "depth" in q.name]
+    depths, info = scene_depths(cap, cache, CFG.depth_iterations, CFG.depth_train_side)
+    again, _ = scene_depths(cap, cache, CFG.depth_iterations, CFG.depth_train_side)   # read from the cache
+    assert sorted(depths) == sorted(again) == cap.names and info["views"] == cap.names
+    assert all(np.array_equal(depths[n], again[n]) for n in cap.names)

@@ -1,5 +1,6 @@
 """One I/O policy (oscd_core.io): image listing, reading without EXIF orientation (as
-pycolmap/COLMAP), GT masks, COLMAP models with numpy-2 reprs."""
+pycolmap/COLMAP), GT masks, COLMAP models with numpy-2 reprs, folders written atomically."""
+import shutil
 
 import numpy as np
 import pytest
@@ -7,7 +8,7 @@ from PIL import Image
 
 from oscd_core.errors import InputError
 from oscd_core.io import (IMAGE_SUFFIXES, image_size, is_image, list_images, load_gt_masks, read_image,
-                          read_mask)
+                          read_mask, write_folder_atomically)
 
 
 def test_exif_orientation_is_not_applied(tmp_path):
@@ -44,3 +45,45 @@ def test_listing_masks_and_errors(tmp_path):
         read_image(tmp_path / "notes.txt")
     with pytest.raises(InputError, match="no such file"):
         read_image(tmp_path / "missing.png")
+
+
+def test_write_folder_atomically(tmp_path):
+    """A failed build leaves neither the folder nor its temporary sibling; a build writes the whole
+    folder or none of it; an incomplete folder is replaced; one that another writer completed while
+    this build ran is kept, and this build's folder dropped."""
+    dest = tmp_path / "entry"
+
+    def fail(tmp):
+        (tmp / "part").write_text("half")
+        raise RuntimeError("killed")
+
+    with pytest.raises(RuntimeError, match="killed"):
+        write_folder_atomically(dest, fail)
+    assert list(tmp_path.iterdir()) == []
+
+    def build(text):
+        def write(tmp):
+            (tmp / "done").write_text(text)
+            return text
+        return write
+
+    dest.mkdir()
+    (dest / "part").write_text("half")       # an older writer's leftovers: not complete
+    done = lambda d: (d / "done").is_file()   # noqa: E731
+    assert write_folder_atomically(dest, build("first"), complete=done) == "first"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["entry"]
+    assert [p.name for p in dest.iterdir()] == ["done"] and (dest / "done").read_text() == "first"
+
+    def racing(tmp):     # another process finishes `dest` while this build runs
+        shutil.rmtree(dest)
+        dest.mkdir()
+        (dest / "done").write_text("theirs")
+        (tmp / "done").write_text("ours")
+        return "ours"
+
+    assert write_folder_atomically(dest, racing, complete=done) == "ours"
+    assert (dest / "done").read_text() == "theirs"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["entry"]
+    # without `complete`, the folder is always replaced
+    assert write_folder_atomically(dest, racing) == "ours"
+    assert (dest / "done").read_text() == "ours"

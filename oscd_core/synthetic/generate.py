@@ -15,8 +15,6 @@ import hashlib
 import json
 import logging
 import os
-import shutil
-import tempfile
 import time
 from dataclasses import replace
 from concurrent.futures import ThreadPoolExecutor
@@ -29,6 +27,7 @@ from tqdm import tqdm
 
 from ..camera import Camera, write_colmap_text
 from ..errors import InputError
+from ..io import write_folder_atomically
 from .changes import sample_distractors, sample_round_changes
 from .presets import SynthConfig, get_preset
 from .raycast import DeviceTextures, Illumination, expose, id_depth, render_view
@@ -165,19 +164,14 @@ def generate_site(preset: str | SynthConfig, seed: int, out: str | Path, rounds:
 def write_site_atomically(out: Path, build: Callable[[Path], dict], preview: bool = False) -> dict:
     """Write a site with `build(folder) -> manifest` into a temporary sibling of `out`, then
     replace `out` with it: a failure or a kill never leaves a half-written site."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
-    try:
+
+    def build_site(tmp: Path) -> dict:
         manifest = build(tmp)
         if preview:
             write_preview(tmp, manifest)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
-    return manifest
+        return manifest
+
+    return write_folder_atomically(out, build_site)
 
 
 def _generate(config: SynthConfig, seed: int, out: Path, rounds: int, device: str,

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..camera import Camera, undistort_colmap_model
 from ..errors import InputError
-from ..io import fit_max_side, is_image, list_images, read_colmap_model, read_image
+from ..io import fit_max_side, is_image, list_images, read_colmap_model, read_image, write_folder_atomically
 
 log = logging.getLogger(__name__)
 
@@ -135,11 +135,11 @@ def load_capture(real_dir: str | Path, max_side: int = 480, n_reference: int | N
         src_dir, undistorted = img_dir, False
         if model.distorted:
             und = work / "undistorted"
-            if not (und / "sparse").is_dir():
+            if not (und / "sparse").is_dir():   # seeds of one capture may be injected side by side
                 log.info("undistorting %s to PINHOLE with pycolmap", model_dir)
-                model, src_dir = undistort_colmap_model(model_dir, img_dir, und)
-            else:
-                model, src_dir = read_colmap_model(und / "sparse"), und / "images"
+                write_folder_atomically(und, lambda tmp: undistort_colmap_model(model_dir, img_dir, tmp),
+                                        complete=lambda d: (d / "sparse").is_dir())
+            model, src_dir = read_colmap_model(und / "sparse"), und / "images"
             undistorted = True
     by_name = {p.name: p for p in files}
     names = [n for n in model.names if n in by_name or (src_dir / n).is_file()]
@@ -223,7 +223,6 @@ def scene_depths(capture: Capture, cache: str | Path | None = None, iterations: 
     view, fused with the COLMAP points (`fuse_depth`). Cached under cache/<key>/depth_*."""
     import torch
 
-    from ..gaussians import Gaussians
     from ..recon.train import train_reference
     from ..render import rasterize
 
@@ -235,33 +234,32 @@ def scene_depths(capture: Capture, cache: str | Path | None = None, iterations: 
         info = json.loads(info_path.read_text())
         if sorted(info.get("views", [])) == capture.names:
             return {n: np.load(folder / f"{n}.npy") for n in capture.names}, info
-    folder.mkdir(parents=True, exist_ok=True)
-    ply = folder / "depth_gaussians.ply"
-    ref = capture.reference
-    if ply.is_file():
-        g = Gaussians.load_ply(ply)
-        psnr = None
-    else:
+
+    def build(tmp: Path) -> tuple[dict[str, np.ndarray], dict]:
+        ref = capture.reference
         res = train_reference([capture.images[n] for n in ref], [capture.cameras[n] for n in ref],
                               capture.points, capture.colors, depth_train_config(iterations, train_side))
-        g, psnr = res.gaussians, res.psnr_train
-        g.save_ply(ply)
-    depths, stats = {}, {}
-    with torch.no_grad():
-        for n in capture.names:
-            # rendered at the training resolution (rendered larger, the small splats leave
-            # gaps of low opacity), then upsampled to the working size
-            cam = capture.cameras[n]
-            small = cam.scaled(min(1.0, train_side / max(cam.width, cam.height)))
-            out = rasterize(g, small, backend="numba")
-            alpha = out.alpha.cpu().numpy()
-            dep = (out.depth / out.alpha.clamp(min=1e-6)).cpu().numpy()
-            size = (cam.width, cam.height)
-            alpha = cv2.resize(alpha, size, interpolation=cv2.INTER_LINEAR)
-            dep = cv2.resize(dep, size, interpolation=cv2.INTER_NEAREST)
-            depths[n], stats[n] = fuse_depth(dep, alpha, point_depth(cam, capture.points))
-            np.save(folder / f"{n}.npy", depths[n])
-    info = {"views": capture.names, "iterations": iterations, "train_side": train_side, "psnr_train": psnr,
-            "n_gaussians": len(g), "per_view": stats}
-    info_path.write_text(json.dumps(info, indent=1))
-    return depths, info
+        g = res.gaussians
+        g.save_ply(tmp / "depth_gaussians.ply")
+        depths, stats = {}, {}
+        with torch.no_grad():
+            for n in capture.names:
+                # rendered at the training resolution (rendered larger, the small splats leave
+                # gaps of low opacity), then upsampled to the working size
+                cam = capture.cameras[n]
+                small = cam.scaled(min(1.0, train_side / max(cam.width, cam.height)))
+                out = rasterize(g, small, backend="numba")
+                alpha = out.alpha.cpu().numpy()
+                dep = (out.depth / out.alpha.clamp(min=1e-6)).cpu().numpy()
+                size = (cam.width, cam.height)
+                alpha = cv2.resize(alpha, size, interpolation=cv2.INTER_LINEAR)
+                dep = cv2.resize(dep, size, interpolation=cv2.INTER_NEAREST)
+                depths[n], stats[n] = fuse_depth(dep, alpha, point_depth(cam, capture.points))
+                np.save(tmp / f"{n}.npy", depths[n])
+        info = {"views": capture.names, "iterations": iterations, "train_side": train_side,
+                "psnr_train": res.psnr_train, "n_gaussians": len(g), "per_view": stats}
+        (tmp / "info.json").write_text(json.dumps(info, indent=1))
+        return depths, info
+
+    # the seeds of one capture may be injected side by side: the first whole folder stays
+    return write_folder_atomically(folder, build, complete=lambda d: (d / "info.json").is_file())
