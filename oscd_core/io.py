@@ -142,8 +142,8 @@ def write_folder_atomically(dest: str | Path, build: Callable[[Path], T],
     try:
         result = build(tmp)
         if complete is None or not (dest.exists() and complete(dest)):
-            if dest.exists():
-                shutil.rmtree(dest)
+            if dest.exists():   # an incomplete leftover (or, without `complete`, any earlier folder)
+                shutil.rmtree(dest, ignore_errors=True)   # a concurrent writer may remove it too
             try:
                 os.replace(tmp, dest)
             except OSError:   # another writer's folder came between our check and the rename
