@@ -229,11 +229,15 @@ def scene_depths(capture: Capture, cache: str | Path | None = None, iterations: 
     cache = Path(cache) if cache is not None else cache_root()
     tag = f"depth_v{DEPTH_VERSION}_{iterations}_{train_side}_" + hashlib.sha256("|".join(capture.reference).encode()).hexdigest()[:8]
     folder = cache / capture.key / tag
-    info_path = folder / "info.json"
-    if info_path.is_file():
-        info = json.loads(info_path.read_text())
-        if sorted(info.get("views", [])) == capture.names:
-            return {n: np.load(folder / f"{n}.npy") for n in capture.names}, info
+
+    def cached(d: Path) -> dict | None:
+        """The info of a whole depth folder for these views, else None."""
+        info = json.loads((d / "info.json").read_text()) if (d / "info.json").is_file() else {}
+        return info if sorted(info.get("views", [])) == capture.names else None
+
+    info = cached(folder)
+    if info is not None:
+        return {n: np.load(folder / f"{n}.npy") for n in capture.names}, info
 
     def build(tmp: Path) -> tuple[dict[str, np.ndarray], dict]:
         ref = capture.reference
@@ -262,4 +266,4 @@ def scene_depths(capture: Capture, cache: str | Path | None = None, iterations: 
         return depths, info
 
     # the seeds of one capture may be injected side by side: the first whole folder stays
-    return write_folder_atomically(folder, build, complete=lambda d: (d / "info.json").is_file())
+    return write_folder_atomically(folder, build, complete=lambda d: cached(d) is not None)
