@@ -86,6 +86,13 @@ if numba is not None:
             cap[t + 1] = cap[t] + min(cap[t + 1], TILE * TILE * (counts[t + 1] - counts[t]))
         return counts, lists, cap
 
+    @njit(cache=True, inline="always")
+    def _row_times(a0, a1, a2, M):
+        """The row vector (a0, a1, a2) times the 3×3 matrix M, each entry summed left to right
+        (as torch's small matmul)."""
+        return (a0 * M[0, 0] + a1 * M[1, 0] + a2 * M[2, 0], a0 * M[0, 1] + a1 * M[1, 1] + a2 * M[2, 1],
+                a0 * M[0, 2] + a1 * M[1, 2] + a2 * M[2, 2])
+
     @njit(cache=True, nogil=True)
     def _project_frozen(means, cov3d, opacity, R, t, f, c, lim, near, width, height, alpha_min, dilation,
                         means2d, depth, conic, cov2d, valid, boxes):
@@ -115,19 +122,11 @@ if numba is not None:
             j00, j02 = inv * f[0], -f[0] * xc / zz
             j11, j12 = inv * f[1], -f[1] * yc / zz
             # T = J·R (2×3; J's zeros take part in the sums, as in the matmul), A = T·Σ, cov = A·Tᵀ
-            t00 = j00 * R[0, 0] + zero * R[1, 0] + j02 * R[2, 0]
-            t01 = j00 * R[0, 1] + zero * R[1, 1] + j02 * R[2, 1]
-            t02 = j00 * R[0, 2] + zero * R[1, 2] + j02 * R[2, 2]
-            t10 = zero * R[0, 0] + j11 * R[1, 0] + j12 * R[2, 0]
-            t11 = zero * R[0, 1] + j11 * R[1, 1] + j12 * R[2, 1]
-            t12 = zero * R[0, 2] + j11 * R[1, 2] + j12 * R[2, 2]
+            t00, t01, t02 = _row_times(j00, zero, j02, R)
+            t10, t11, t12 = _row_times(zero, j11, j12, R)
             S = cov3d[i]
-            a00 = t00 * S[0, 0] + t01 * S[1, 0] + t02 * S[2, 0]
-            a01 = t00 * S[0, 1] + t01 * S[1, 1] + t02 * S[2, 1]
-            a02 = t00 * S[0, 2] + t01 * S[1, 2] + t02 * S[2, 2]
-            a10 = t10 * S[0, 0] + t11 * S[1, 0] + t12 * S[2, 0]
-            a11 = t10 * S[0, 1] + t11 * S[1, 1] + t12 * S[2, 1]
-            a12 = t10 * S[0, 2] + t11 * S[1, 2] + t12 * S[2, 2]
+            a00, a01, a02 = _row_times(t00, t01, t02, S)
+            a10, a11, a12 = _row_times(t10, t11, t12, S)
             cxx = a00 * t00 + a01 * t01 + a02 * t02 + dilation
             cxy = a00 * t10 + a01 * t11 + a02 * t12
             cyy = a10 * t10 + a11 * t11 + a12 * t12 + dilation
