@@ -26,7 +26,8 @@ import torch
 
 from ..camera import Camera
 from ..gaussians import Gaussians
-from .projection import ALPHA_MAX, ALPHA_MIN, DILATION, T_MIN, Projected, pixel_boxes, project, screen_radius
+from .projection import (ALPHA_MAX, ALPHA_MIN, DILATION, T_MIN, Projected, jacobian_limits, pixel_boxes, project,
+                         screen_radius)
 from .types import BlendWeights, RenderOutput
 
 TILE = 16
@@ -468,8 +469,7 @@ class _Tiles:
                                    for v in (x0, x1, y0, y1))
                 ok = ok.cpu().numpy()
             else:
-                *self.boxes, ok = boxes
-                self.boxes = tuple(self.boxes)
+                self.boxes, ok = tuple(boxes[:4]), boxes[4]
             idx = np.flatnonzero(ok)
             # a stable sort has one answer: numpy's is about twice as fast as torch's on the CPU,
             # the radix sort of the depths' bits several times faster again
@@ -615,7 +615,7 @@ def project_frozen(gaussians: Gaussians, camera: Camera, colors: torch.Tensor, n
     t = np.ascontiguousarray(np.asarray(camera.t, f32).reshape(3))
     f = np.array([camera.fx, camera.fy], f32)
     c = np.array([camera.cx, camera.cy], f32)
-    lim = np.array([1.3 * camera.width / (2 * camera.fx), 1.3 * camera.height / (2 * camera.fy)], f32)
+    lim = np.array(jacobian_limits(camera), f32)
     means2d, depth = np.empty((n, 2), f32), np.empty(n, f32)
     conic, cov2d = np.empty((n, 3), f32), np.empty((n, 3), f32)
     valid = np.empty(n, np.bool_)

@@ -43,6 +43,12 @@ def camera_tensors(camera: Camera, device, dtype) -> tuple[torch.Tensor, torch.T
     return R, t, center
 
 
+def jacobian_limits(camera: Camera) -> tuple[float, float]:
+    """The bounds of |x/z| and |y/z| in the projection's Jacobian (3DGS: 1.3 × the half field of
+    view), so that Gaussians far outside the image do not blow up their 2D covariance."""
+    return 1.3 * camera.width / (2 * camera.fx), 1.3 * camera.height / (2 * camera.fy)
+
+
 def project(gaussians: Gaussians, camera: Camera, sh_degree: int | None = None,
             override_color: torch.Tensor | None = None, near: float = 0.01,
             cov3d: torch.Tensor | None = None) -> Projected:
@@ -59,8 +65,7 @@ def project(gaussians: Gaussians, camera: Camera, sh_degree: int | None = None,
     means2d = torch.stack([camera.fx * x / zs + camera.cx, camera.fy * y / zs + camera.cy], -1)
 
     # Jacobian of the perspective map, with 3DGS's clamping of x/z and y/z for stability.
-    limx = 1.3 * camera.width / (2 * camera.fx)
-    limy = 1.3 * camera.height / (2 * camera.fy)
+    limx, limy = jacobian_limits(camera)
     xc = (x / zs).clamp(-limx, limx) * zs
     yc = (y / zs).clamp(-limy, limy) * zs
     zero = torch.zeros_like(zs)
