@@ -225,12 +225,13 @@ if numba is not None:
     @njit(cache=True)
     def _tile_forward(t, starts, lists, geom, x0, x1, y0, y1, cx, cy, k, color, depth, width, height, tiles_x,
                       min_weight, out_color, out_alpha, out_depth, counts, t_final, last, visible,
-                      with_weights, cap, buf_g, buf_w, buf_li, t_stop):
+                      with_weights, cap, buf_g, buf_w, buf_li, t_stop, full):
         """Composite one tile front to back, Gaussian by Gaussian over its box: colour/alpha/
         depth, final transmittance, the last contributing list entry per pixel, `visible`;
         with `with_weights`, every weight ≥ min_weight goes to the tile's buffer (from
         cap[t]: Gaussian, weight, pixel within the tile) and counts[p] counts them. A pixel
-        also stops once its transmittance is below `t_stop` (0: only the 3DGS rule)."""
+        also stops once its transmittance is below `t_stop` (0: only the 3DGS rule). Without
+        `full`, depth, `last` and `visible` are not written (a render without backward)."""
         tx0, ty0, tw, th = _tile_rect(t, tiles_x, width, height)
         T = np.ones(TILE * TILE, np.float64)
         done = np.zeros(TILE * TILE, np.bool_)
@@ -277,8 +278,9 @@ if numba is not None:
                         n_done += 1
                     p = y * width + x
                     n_pairs += 1
-                    visible[g] = True
-                    last[p] = j
+                    if full:
+                        visible[g] = True
+                        last[p] = j
                     if C == 3:
                         out_color[p, 0] += w * color[g, 0]
                         out_color[p, 1] += w * color[g, 1]
@@ -287,7 +289,8 @@ if numba is not None:
                         for ch in range(C):
                             out_color[p, ch] += w * color[g, ch]
                     out_alpha[p] += w
-                    out_depth[p] += w * depth[g]
+                    if full:
+                        out_depth[p] += w * depth[g]
                     if with_weights and w >= min_weight:
                         buf_g[q] = g
                         buf_w[q] = w
@@ -302,14 +305,14 @@ if numba is not None:
     @njit(parallel=True, cache=True, nogil=True)
     def _forward(starts, lists, geom, x0, x1, y0, y1, cx, cy, k, color, depth, width, height, tiles_x, min_weight,
                  out_color, out_alpha, out_depth, counts, t_final, last, visible, with_weights, cap, buf_g, buf_w,
-                 buf_li, used, t_stop):
+                 buf_li, used, t_stop, full):
         n_t = starts.shape[0] - 1
         pairs = np.zeros(n_t, np.int64)
         for t in prange(n_t):
             pairs[t], used[t] = _tile_forward(t, starts, lists, geom, x0, x1, y0, y1, cx, cy, k, color, depth, width,
                                               height, tiles_x, min_weight, out_color, out_alpha, out_depth, counts,
                                               t_final, last, visible, with_weights, cap, buf_g, buf_w, buf_li,
-                                              t_stop)
+                                              t_stop, full)
         return pairs.sum()
 
     @njit(parallel=True, cache=True, nogil=True)
@@ -409,7 +412,10 @@ if numba is not None:
     def _csr_transpose(crow, col, val, n_cols, n_chunks):
         """Counting sort by column in `n_chunks` row blocks: one histogram per block, then
         every block writes its entries from its own cursors, so the rows of every column
-        stay in increasing order (the same arrays as a serial counting sort)."""
+        stay in increasing order (the same arrays as a serial counting sort). Each entry is
+        written once, as its row and its float32 weight's bits packed in one int64, then
+        unpacked in one streaming pass: one random write per entry instead of two (1.35×
+        on dev s11's views, one thread). `nnz` < 2³¹ (checked by `csr_transpose`)."""
         n_rows = crow.shape[0] - 1
         nnz = col.shape[0]
         bounds = np.empty(n_chunks + 1, np.int64)      # row blocks of about equal nnz
@@ -420,10 +426,11 @@ if numba is not None:
                 r += 1
             bounds[c] = r
         bounds[n_chunks] = n_rows
-        hist = np.zeros((n_chunks, n_cols + 1), np.int64)
+        hist = np.zeros((n_chunks, n_cols + 1), np.int32)
         for c in prange(n_chunks):
+            h = hist[c]
             for q in range(crow[bounds[c]], crow[bounds[c + 1]]):
-                hist[c, col[q] + 1] += 1
+                h[col[q] + 1] += 1
         crow_t = np.zeros(n_cols + 1, np.int64)
         for g in range(n_cols):
             tot = 0
@@ -436,16 +443,24 @@ if numba is not None:
                 h = hist[c, g + 1]
                 hist[c, g] = start
                 start += h
-        col_t = np.empty(nnz, np.int32)
-        val_t = np.empty(nnz, val.dtype)
+        bits = val.view(np.int32)
+        packed = np.empty(nnz, np.int64)
         for c in prange(n_chunks):
+            cursor = hist[c]
             for rr in range(bounds[c], bounds[c + 1]):
+                row = np.int64(rr) << 32
                 for q in range(crow[rr], crow[rr + 1]):
-                    z = hist[c, col[q]]
-                    col_t[z] = rr
-                    val_t[z] = val[q]
-                    hist[c, col[q]] = z + 1
-        return crow_t, col_t, val_t
+                    k = col[q]
+                    z = cursor[k]
+                    packed[z] = row | (np.int64(bits[q]) & 0xFFFFFFFF)
+                    cursor[k] = z + 1
+        col_t = np.empty(nnz, np.int32)
+        bits_t = np.empty(nnz, np.int32)
+        for z in prange(nnz):
+            e = packed[z]
+            col_t[z] = np.int32(e >> 32)
+            bits_t[z] = np.int32(e & 0xFFFFFFFF)
+        return crow_t, col_t, bits_t.view(np.float32)
 
 
 def _require() -> None:
@@ -492,11 +507,12 @@ class _Tiles:
         return (self.starts, self.lists, self.geom, *self.boxes, self.cx, self.cy, self.k)
 
     def forward(self, color: np.ndarray, depth: np.ndarray, min_weight: float = 0.0, with_weights: bool = False,
-                t_stop: float = 0.0):
+                t_stop: float = 0.0, full: bool = True):
         """One pass: colour P×C, alpha, depth (float64), final transmittance, last list entry
         per pixel, visible, n_pairs, and (with `with_weights`) the CSR arrays of W. `t_stop`: a
         pixel stops once its transmittance is below it (0: the 3DGS rule alone); the backward
-        pass assumes 0."""
+        pass assumes 0. Without `full`, depth stays 0, last −1 and visible False (what a render
+        that needs no backward skips: 6 % of the pass on dev s11)."""
         W, H = self.width, self.height
         P, C, N = W * H, color.shape[1], color.shape[0]
         out_color = np.zeros((P, C), np.float64)
@@ -511,7 +527,7 @@ class _Tiles:
         used = np.zeros(len(self.cap) - 1, np.int64)
         n_pairs = _forward(*self.args(), color, depth, W, H, self.tiles_x, float(max(min_weight, 0.0)), out_color,
                            out_alpha, out_depth, counts, t_final, last, visible, with_weights, self.cap, buf_g, buf_w,
-                           buf_li, used, float(t_stop))
+                           buf_li, used, float(t_stop), bool(full))
         csr = None
         if with_weights:
             crow = np.zeros(P + 1, np.int64)
@@ -593,7 +609,8 @@ def render_with_weights(gaussians: Gaussians, camera: Camera, colors: torch.Tens
             proj = project(gaussians, camera, 0, colors, near, cov3d)
             tiles = _Tiles(proj, W, H)
         col, *_, (crow, g, w) = tiles.forward(proj.color.float().contiguous().numpy(),
-                                              proj.depth.float().contiguous().numpy(), min_weight, True, t_stop)
+                                              proj.depth.float().contiguous().numpy(), min_weight, True, t_stop,
+                                              full=False)
     return (torch.from_numpy(col.astype(np.float32)).reshape(H, W, -1),
             WeightsCSR(crow, g, w, H, W, len(gaussians)))
 
@@ -649,8 +666,10 @@ class WeightsCSR:
 def csr_transpose(crow: np.ndarray, col: np.ndarray, val: np.ndarray, n_cols: int):
     """(crow_t, col_t, val_t) of the transpose of a CSR matrix with `n_cols` columns."""
     _require()
+    if len(col) >= 2 ** 31:
+        raise ValueError(f"csr_transpose: {len(col)} entries; at most 2**31 - 1 (int32 cursors)")
     return _csr_transpose(np.ascontiguousarray(crow, np.int64), np.ascontiguousarray(col, np.int32),
-                          np.ascontiguousarray(val), int(n_cols), max(1, numba.get_num_threads()))
+                          np.ascontiguousarray(val, np.float32), int(n_cols), max(1, numba.get_num_threads()))
 
 
 def blend_weights_numba(gaussians: Gaussians, camera: Camera, min_weight: float = 0.0, near: float = 0.01) -> BlendWeights:
