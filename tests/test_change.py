@@ -1119,6 +1119,28 @@ def test_spilled_state_pickles_by_reference_and_continues(wall_state, tmp_path):
         st.masks()
 
 
+def test_a_dropped_round_removes_its_scratch_folder_at_once(wall_state, tmp_path):
+    """The views hold their cache but the cache holds them weakly: with no reference cycle the
+    scratch folder goes as soon as the round's detector is dropped, not whenever the garbage
+    collector runs (a process benching or serving several long rounds filled its disk: 22 GB per
+    1000-frame round)."""
+    import gc
+
+    g, cams, _ = wall_state
+    frames, poses = _long_round(g, cams)
+    gc.collect()
+    gc.disable()
+    try:
+        det, _ = _run(g, frames, poses, 2, tmp_path)
+        det.refine(20)
+        folder = det.state.cache.folder
+        assert folder is not None and any(folder.glob("*.bin"))
+        del det
+        assert not folder.exists()
+    finally:
+        gc.enable()
+
+
 def test_unwritable_scratch_folder_is_a_clear_error(wall_state, tmp_path):
     from oscd_core.change.spill import ScratchError
 

@@ -83,7 +83,10 @@ class ViewCache:
         self.folder: Path | None = None
         self.stats = {"spilled": 0, "loads": 0, "prefetched": 0, "bytes_written": 0, "bytes_read": 0}
         self._next = 0
-        self._hot: OrderedDict[int, "ChangeView"] = OrderedDict()
+        # weak: the views hold their cache, so a strong link back would make a cycle, and the
+        # scratch folder (GBs for a long round) would wait for the garbage collector after the
+        # round's state is dropped; this way it goes with the last view
+        self._hot: OrderedDict[int, weakref.ref] = OrderedDict()
         self._pending: dict[int, Future] = {}
         self._pool: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
@@ -100,12 +103,14 @@ class ViewCache:
 
     def touch(self, view: "ChangeView") -> None:
         """Mark `view` (hot) as just used; spill the least recently used beyond capacity."""
-        self._hot[view._key] = view
+        self._hot[view._key] = weakref.ref(view)
         self._hot.move_to_end(view._key)
         if self.capacity > 0:
             while len(self._hot) > self.capacity:
-                _, old = self._hot.popitem(last=False)
-                self._evict(old)
+                _, ref = self._hot.popitem(last=False)
+                old = ref()
+                if old is not None:
+                    self._evict(old)
 
     def release(self, view: "ChangeView") -> None:
         """Spill `view` now (it will not be drawn soon), before the LRU would evict a view
@@ -118,7 +123,10 @@ class ViewCache:
         return len(self._hot)
 
     def hot_bytes(self) -> int:
-        return int(sum(v._nbytes for v in self._hot.values()))
+        return int(sum(v._nbytes for v in self._live()))
+
+    def _live(self) -> list["ChangeView"]:
+        return [v for v in (r() for r in self._hot.values()) if v is not None]
 
     # -- disk ----------------------------------------------------------------------------
     def _ensure_folder(self) -> Path:
@@ -183,7 +191,7 @@ class ViewCache:
 
     def flush(self) -> None:
         """Write every hot view not yet on disk (before pickling a spilled round)."""
-        for v in list(self._hot.values()):
+        for v in self._live():
             if v._file is None:
                 self._write(v)
 
