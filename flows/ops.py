@@ -300,8 +300,8 @@ def publish_report_link(site_id: str, page, round: int | None = None) -> bool:
 def list_runs(site: str | None = None, failed: bool = False, limit: int = 200) -> list[dict[str, Any]]:
     """The campaign flow runs, newest first: id, flow, site, round, state, started, failed stage."""
     from prefect.client.orchestration import get_client
-    from prefect.client.schemas.filters import (FlowFilter, FlowFilterName, FlowRunFilter, FlowRunFilterId,
-                                                FlowRunFilterState, FlowRunFilterStateType)
+    from prefect.client.schemas.filters import (FlowFilter, FlowFilterName, FlowRunFilter, FlowRunFilterState,
+                                                FlowRunFilterStateType)
     from prefect.client.schemas.objects import StateType
     from prefect.client.schemas.sorting import FlowRunSort
 
@@ -313,12 +313,8 @@ def list_runs(site: str | None = None, failed: bool = False, limit: int = 200) -
         runs = client.read_flow_runs(flow_filter=FlowFilter(name=FlowFilterName(any_=list(FLOWS))),
                                      flow_run_filter=run_filter, sort=FlowRunSort.START_TIME_DESC, limit=limit)
         runs = [r for r in runs if site is None or r.parameters.get("site") == site]
-        failed_tasks: dict[Any, str] = {}
-        bad = [r.id for r in runs if r.state is not None and (r.state.is_failed() or r.state.is_crashed())]
-        if bad:
-            for t in client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=bad))):
-                if t.state is not None and (t.state.is_failed() or t.state.is_crashed()):
-                    failed_tasks.setdefault(t.flow_run_id, t.name.rsplit("-", 1)[0])
+        bad = [r for r in runs if r.state is not None and (r.state.is_failed() or r.state.is_crashed())]
+        failed_tasks = _failed_stages(client, bad)
         flows = {f.id: f.name for f in client.read_flows(flow_filter=FlowFilter(name=FlowFilterName(any_=list(FLOWS))))}
     out = []
     for r in runs:
@@ -331,6 +327,31 @@ def list_runs(site: str | None = None, failed: bool = False, limit: int = 200) -
                     and not r.state.is_completed() else None,
                     "deployment": str(r.deployment_id) if r.deployment_id else None})
     return out
+
+
+def _failed_stages(client, bad: list, settle_s: float = 30.0, wait_s: float = 5.0) -> dict[Any, str]:
+    """{flow run id: the stage (task name) that failed} for the failed flow runs `bad`. Prefect
+    records task-run states from events, after the flow run's own state: a run that ended less
+    than `settle_s` ago may not show its failed task yet (a loaded machine, seconds), so those are
+    read again for up to `wait_s`."""
+    import time
+    from datetime import datetime, timezone
+
+    from prefect.client.schemas.filters import FlowRunFilter, FlowRunFilterId
+
+    out: dict[Any, str] = {}
+    if not bad:
+        return out
+    now = datetime.now(timezone.utc)
+    recent = {r.id for r in bad if r.end_time is None or (now - r.end_time).total_seconds() < settle_s}
+    deadline = time.monotonic() + wait_s
+    while True:
+        for t in client.read_task_runs(flow_run_filter=FlowRunFilter(id=FlowRunFilterId(any_=[r.id for r in bad]))):
+            if t.state is not None and (t.state.is_failed() or t.state.is_crashed()):
+                out.setdefault(t.flow_run_id, t.name.rsplit("-", 1)[0])
+        if not (recent - set(out)) or time.monotonic() > deadline:
+            return out
+        time.sleep(0.25)
 
 
 def read_run(flow_run_id: str):
