@@ -125,6 +125,70 @@ def test_a_value_ceiling_lets_a_gaussian_seen_unchanged_again_come_back(wall_sta
     assert ChangeConfig.preset("cpu").fusion.max_value == 1.0 and ChangeConfig.preset("paper").fusion.max_value is None
 
 
+def test_compiled_lobe_kernels_match_the_torch_formula():
+    from oscd_core.change.lobe import directions, lobe_gradient, lobe_term
+
+    rng = np.random.default_rng(4)
+    means = torch.from_numpy(rng.normal(0, 2, (500, 3)).astype(np.float32))
+    center = np.array([0.3, -1.0, 4.0])
+    coef = torch.from_numpy(rng.normal(0, 1, (500, 3)).astype(np.float32))
+    g = torch.from_numpy(rng.normal(0, 1, 500).astype(np.float32))
+    dirs = directions(means, center)
+    assert torch.allclose(dirs.norm(dim=1), torch.ones(500), atol=1e-6)
+    assert torch.allclose(lobe_term(means, center, coef, 0.24), 0.24 * (dirs * coef).sum(1), atol=1e-6)
+    ref = torch.cat([g[:, None] * 0.28, g[:, None] * 0.24 * dirs], 1)
+    assert torch.allclose(lobe_gradient(means, center, g, 0.28, 0.24), ref, atol=1e-6)
+    # differentiable where the coefficients ask for it (the autograd path)
+    c = coef.clone().requires_grad_(True)
+    lobe_term(means, center, c, 0.24).sum().backward()
+    assert torch.allclose(c.grad, 0.24 * dirs, atol=1e-6)
+
+
+def test_direction_lobe_gradient_matches_autograd(wall_state):
+    """With `value_sh_degree` 1 (d of N×4), the sparse path's explicit gradient of every
+    coefficient equals autograd's through the rasteriser, clamps at 0 and max_value included."""
+    g, cams, cues = wall_state
+    st = _state(g, cams, cues, value_sh_degree=1, max_value=1.0)
+    assert st.d.shape == (len(g), 4)
+    d = torch.from_numpy(np.random.default_rng(2).normal(0, 0.8, (len(g), 4)).astype(np.float32))
+    x = fusion.pre_values(d, st.config, st.lobe_at(st.views[0]))
+    assert bool((x < 0).any()) and bool((x > 1).any())          # both clamps are exercised
+    for i in range(len(cams)):
+        ls, gs = fusion.loss_and_grad_sparse(st.views[i], d, st.config, at=st.lobe_at(st.views[i]))
+        la, ga = fusion.loss_and_grad_autograd(st, st.views[i], d)
+        assert gs.shape == d.shape and ls == pytest.approx(la, abs=1e-6)
+        assert float((gs - ga).abs().max()) <= 1e-5
+        assert float(ga[:, 1:].abs().max()) > 1e-4               # the lobe gets a real gradient
+    # the constant term alone is the view-independent value; without a view, values() gives it
+    st.d = d
+    assert torch.equal(st.values(), fusion.change_values(d[:, 0], st.config).clamp(max=1.0))
+
+
+def test_direction_lobe_keeps_a_patch_changed_from_one_view_only():
+    """The halo of an added object: the wall behind it is changed from the view the object blocks
+    and unchanged from another. One value per Gaussian must split the difference; the lobe
+    flags the patch from the first view and leaves it clear from the second."""
+    g = _wall(n=40, m=30)
+    left = Camera.look_at([-1.2, 0, 0.0], [0, 0, 3.0], [0, -1, 0], 60.0, 60.0, W / 2, H / 2, W, H)
+    right = Camera.look_at([1.2, 0, 0.0], [0, 0, 3.0], [0, -1, 0], 60.0, 60.0, W / 2, H / 2, W, H)
+    cue_left, inside = _square_cue(left, 0)
+    cue_right = torch.from_numpy(np.random.default_rng(1).uniform(0, 0.3, (H, W)).astype(np.float32))
+    out = {}
+    for degree in (0, 1):
+        st = ChangeState.create(g, ChangeConfig.preset("cpu", {"fusion.value_sh_degree": degree}).fusion)
+        st.views += [fusion.make_view(st, "left", left, cue_left.reshape(-1)),
+                     fusion.make_view(st, "right", right, cue_right.reshape(-1))]
+        for k in range(600):
+            fusion.fusion_step(st, k % 2)
+        seen = (st.views[0].matrices()[0].to_dense()[torch.from_numpy(inside.reshape(-1))] > 0.1).any(0)
+        patch = (st.views[1].render(seen.float()) > 0.5).reshape(H, W)   # the left view's patch, seen from the right
+        assert int(patch.sum()) > 50
+        out[degree] = (float(st.change_map(0)[torch.from_numpy(inside)].mean()), float(st.change_map(1)[patch].mean()))
+    (left0, right0), (left1, right1) = out[0], out[1]
+    assert left1 > 0.6 and right1 < 0.1, out                            # changed from the left only
+    assert right0 > 0.3 and left1 > left0 + 0.1, out                    # the constant value splits the difference
+
+
 def test_sparse_path_matches_autograd_rasteriser(wall_state):
     g, cams, cues = wall_state
     st = _state(g, cams, cues)
@@ -1011,8 +1075,9 @@ def test_split_gaussians_of_a_spilled_round_give_the_masks_in_ram(wall_state, tm
     _, cams, _ = wall_state
     g = _coarse_wall()
     frames, poses = _long_round(g, cams)
-    ram, online_ram = _run(g, frames, poses, 0, tmp_path, split_min_fraction=0.1, split_min_pixels=2.0)
-    spill, online_spill = _run(g, frames, poses, 2, tmp_path, split_min_fraction=0.1, split_min_pixels=2.0)
+    split = {"split_min_fraction": 0.1, "split_min_pixels": 2.0, "value_sh_degree": 0}   # splits need one value
+    ram, online_ram = _run(g, frames, poses, 0, tmp_path, **split)
+    spill, online_spill = _run(g, frames, poses, 2, tmp_path, **split)
     assert ram.state.splits is not None and ram.state.splits.n_split > 0
     assert spill.state.cache.stats["loads"] > 0
     assert all(np.array_equal(online_ram[n], online_spill[n]) for n in online_ram)

@@ -60,7 +60,8 @@ def mv3dcd_masks(geometry: Gaussians, views: list[ChangeView], cues: dict[str, C
     cfg = resolve_config(config)
     b = cfg.baselines
     fc = cfg.fusion.model_copy(update={"lr": b.mv3dcd_lr, "mask_rule": "fused",   # its masks: m > 0.5 only
-                                       "support_cue": 0.0, "max_value": None, "snap_radius": 0.0})
+                                       "support_cue": 0.0, "max_value": None, "snap_radius": 0.0,
+                                       "value_sh_degree": 0})   # its own fit of one value per Gaussian
     st = ChangeState.create(geometry, fc)
     st.views = list(views)
 

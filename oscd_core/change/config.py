@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Any, Literal, Mapping
 
-from pydantic import BaseModel, Field, field_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
 
 from ..config import apply_overrides, preset_values
 from ..pose import PoseConfig
@@ -92,6 +92,19 @@ class FusionConfig(BaseModel):
                                  "refined F1 0.769 / 0.785 against 0.831 / 0.837 with the projection. On s15's 1000-"
                                  "frame round it loses: 0.831 / 0.832 → 0.809 / 0.798. 25-frame rounds and the real "
                                  "sites move within ±0.01 (README). The cpu/gpu presets use it")
+    value_sh_degree: int = Field(0, ge=0, le=1, description="0: one change value per Gaussian (the paper). 1: "
+                                 "the value also varies with the viewing direction, c_v = offset + scale·d₀ + "
+                                 "value_sh_scale·Y₁·(dir_v·d₁…₃), dir_v the unit vector from the Gaussian to view v's "
+                                 "camera (a degree-1 SH lobe; d is then N×4). R_change keeps R_ref's geometry, so an "
+                                 "added object's change lands on the surface behind it, a different patch in every "
+                                 "view: with one value, views from elsewhere see that patch beside the object as a "
+                                 "changed halo; with the lobe it is changed only from the directions the object "
+                                 "blocks. The cpu/gpu presets use it: the 1000-frame dev s15 round online / refined "
+                                 "F1 0.865 / 0.861 → 0.879 / 0.882, the real sites online +0.012, the 25-frame dev "
+                                 "rounds +0.004 / −0.002 (GT poses; README, issue 13, session 23)")
+    value_sh_scale: float = Field(0.5, gt=0.0, description="value_sh_degree 1: the lobe's weight against the "
+                                  "constant term (Adam steps every coefficient by about lr, so this is how fast the "
+                                  "value may turn with the direction)")
     max_value: float | None = Field(None, gt=0.0, description="after every Adam step d is projected so that "
                                     "c ≤ this (None: no ceiling, the official code). m is clamped to [0, 1], so a "
                                     "c far above 1 says nothing more, but a Gaussian pushed there takes as many "
@@ -208,6 +221,13 @@ class FusionConfig(BaseModel):
     scratch_dir: str | None = Field(None, description="where the per-round scratch folders of spilled views go "
                                     "(None: $OSCD_SCRATCH, else the system temporary folder)")
 
+    @model_validator(mode="after")
+    def _check_lobe(self) -> "FusionConfig":
+        if self.value_sh_degree > 0 and self.split_min_fraction > 0:
+            raise ValueError("fusion.value_sh_degree 1 does not combine with online densification "
+                             "(fusion.split_min_fraction > 0): set one of them to 0")
+        return self
+
     def refinement_steps(self, n_views: int) -> int:
         """The post-refinement budget of a round of `n_views` views."""
         return self.refine_steps if self.refine_steps is not None else self.refine_steps_per_view * n_views
@@ -302,7 +322,7 @@ PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "offline_steps": 300
 #: this project's masks and refinement (chosen on the dev and real suites together, README)
 OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "refine_steps": None, "refine_steps_per_view": 25,
               "offline_steps": None, "min_weight": 3e-3, "render_stop": True, "min_reference_alpha": 0.2,
-              "project_values": True, "support_cue": 0.9, "max_value": 1.0, "snap_radius": 0.02}
+              "project_values": True, "support_cue": 0.9, "max_value": 1.0, "snap_radius": 0.02, "value_sh_degree": 1}
 
 CHANGE_PRESETS: dict[str, dict] = {
     # 2-core CPU (the default): frames up to 640 px (the 320x240 dev suite at full size), the

@@ -24,10 +24,13 @@ import torch
 from tqdm.auto import tqdm
 
 from ..camera import Camera
+from ..gaussians import C1 as SH_C1
 from ..render import blend_weights, rasterize
 from .config import FusionConfig
 from .densify import effective_render, effective_transpose, split_step
-from .representation import ChangeState, ChangeView, change_values, ssf_loss, value_ceiling, value_floor
+from .lobe import lobe_gradient
+from .representation import (ChangeState, ChangeView, activate, change_values, pre_values, ssf_loss,
+                             value_ceiling, value_floor)
 
 log = logging.getLogger(__name__)
 
@@ -40,12 +43,13 @@ def make_view(state: ChangeState, name: str, camera: Camera, cue: torch.Tensor,
     return ChangeView.from_weights(name, camera, cue, bw)
 
 
-def loss_and_grad_sparse(view: ChangeView, d: torch.Tensor, config: FusionConfig, extra=None
-                         ) -> tuple[float, torch.Tensor]:
+def loss_and_grad_sparse(view: ChangeView, d: torch.Tensor, config: FusionConfig, extra=None,
+                         at: tuple | None = None) -> tuple[float, torch.Tensor]:
     """L_SSF at `view` and ∂L/∂d by sparse products (explicit gradient); `extra`: the view's
-    (D, Dᵀ) of split Gaussians (`ChangeState.split_matrices`)."""
-    x = config.value_offset + config.value_scale * d
-    c = x.clamp_min(0.0)
+    (D, Dᵀ) of split Gaussians (`ChangeState.split_matrices`); `at`: (means, camera centre) of
+    the view (`ChangeState.lobe_at`) when d carries the direction lobe (N×4)."""
+    x = pre_values(d, config, at)
+    c = activate(x, config, lobe=d.dim() == 2)
     m = effective_render(view, c, extra)
     M = torch.sigmoid(m.clamp(0.0, 1.0))
     C = view.cue
@@ -58,9 +62,13 @@ def loss_and_grad_sparse(view: ChangeView, d: torch.Tensor, config: FusionConfig
         g_M = g_M + 2.0 * mean_m / (1.0 + mean_m * mean_m)
     inside = (m >= 0.0) & (m <= 1.0)
     g_m = g_M * (M * (1.0 - M)) * inside / P
-    g_c = effective_transpose(view, g_m, d.numel(), extra)
-    g_d = g_c * config.value_scale * (x >= 0.0)
-    return float(loss), g_d
+    g_c = effective_transpose(view, g_m, d.shape[0], extra)
+    if d.dim() == 1:
+        return float(loss), g_c * config.value_scale * (x >= 0.0)
+    live = x >= 0.0
+    if config.max_value is not None:
+        live &= x <= config.max_value
+    return float(loss), lobe_gradient(at[0], at[1], g_c * live, config.value_scale, config.value_sh_scale * SH_C1)
 
 
 def loss_and_grad_autograd(state: ChangeState, view: ChangeView, d: torch.Tensor, backend: str = "torch"
@@ -71,7 +79,7 @@ def loss_and_grad_autograd(state: ChangeState, view: ChangeView, d: torch.Tensor
         raise ValueError("the autograd fusion path renders R_ref's geometry: it has no split Gaussians "
                          "(fusion.split_min_fraction must be 0 with fusion.path 'autograd')")
     dd = d.detach().clone().requires_grad_(True)
-    c = change_values(dd, cfg)
+    c = change_values(dd, cfg, state.lobe_at(view))
     out = rasterize(state.geometry, view.camera, backend=backend, override_color=c[:, None])
     m = out.color[..., 0].reshape(-1)
     loss = ssf_loss(view.cue, m, cfg.regulariser)
@@ -90,10 +98,11 @@ def adam_update(state: ChangeState, grad: torch.Tensor) -> None:
     bc2 = 1 - b2 ** state.step
     denom = (state.exp_avg_sq.sqrt() / math.sqrt(bc2)).add_(cfg.adam_eps)
     state.d.addcdiv_(state.exp_avg, denom, value=-cfg.lr / bc1)
+    d0 = state.d if state.d.dim() == 1 else state.d[:, 0]   # the projections bound the constant term
     if cfg.project_values:
-        state.d.clamp_(min=value_floor(cfg))
+        d0.clamp_(min=value_floor(cfg))
     if cfg.max_value is not None:
-        state.d.clamp_(max=value_ceiling(cfg))
+        d0.clamp_(max=value_ceiling(cfg))
 
 
 def fusion_step(state: ChangeState, i: int, path: str | None = None, backend: str = "torch") -> float:
@@ -101,7 +110,7 @@ def fusion_step(state: ChangeState, i: int, path: str | None = None, backend: st
     path = path or state.config.path
     view = state.views[i]
     if path == "sparse":
-        loss, g = loss_and_grad_sparse(view, state.d, state.config, state.split_matrices(i))
+        loss, g = loss_and_grad_sparse(view, state.d, state.config, state.split_matrices(i), state.lobe_at(view))
     elif path == "autograd":
         loss, g = loss_and_grad_autograd(state, view, state.d, backend)
     else:

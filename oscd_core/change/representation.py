@@ -4,7 +4,10 @@ R_change keeps R_ref's geometry frozen (means, scales, rotations, opacities) and
 replaces colour by one learnable scalar d per Gaussian, with the official code's
 semantics: c = max(0, 0.5 + 0.2821·d) (d = 0 at the start, so nothing is flagged),
 m = Σ wᵢ cᵢ clamped to [0, 1], M̃ = sigmoid(m), binary mask m > 0.5, and
-L_SSF = mean(C·(1 − M̃)) + log(1 + mean(M̃)²). `ChangeState` is the picklable
+L_SSF = mean(C·(1 − M̃)) + log(1 + mean(M̃)²). With `fusion.value_sh_degree` 1 the value
+also turns with the viewing direction (a degree-1 SH lobe, d of N×4): a surface behind an
+added object can be changed from the views the object blocks and unchanged from the
+others. `ChangeState` is the picklable
 per-round state: d, its Adam moments and one `ChangeView` per localised frame
 (cue map + the sparse blending weights W_view, so a step re-rasterises nothing).
 """
@@ -20,10 +23,12 @@ import numpy as np
 import torch
 
 from ..camera import Camera
+from ..gaussians import C1 as SH_C1
 from ..gaussians import Gaussians
 from ..render import BlendWeights
 from .config import FusionConfig
 from .densify import Splits, effective_render
+from .lobe import lobe_term
 from .snap import snap_mask
 from .spill import ARRAYS, ViewCache
 
@@ -35,9 +40,30 @@ def frozen_geometry(gaussians: Gaussians) -> Gaussians:
                      torch.zeros(len(g), 1, 3), g.ids)
 
 
-def change_values(d: torch.Tensor, config: FusionConfig) -> torch.Tensor:
-    """Per-Gaussian change value c = max(0, offset + scale·d)."""
-    return torch.clamp_min(config.value_offset + config.value_scale * d, 0.0)
+def change_values(d: torch.Tensor, config: FusionConfig, at: tuple | None = None) -> torch.Tensor:
+    """Per-Gaussian change value c = max(0, x), x = `pre_values`; with the direction lobe (d of
+    N×4) also c ≤ max_value, since only d₀ is projected."""
+    return activate(pre_values(d, config, at), config, lobe=d.dim() == 2)
+
+
+def activate(x: torch.Tensor, config: FusionConfig, lobe: bool = False) -> torch.Tensor:
+    """c from x: max(0, x), and with the direction `lobe` also min(x, max_value)."""
+    if lobe and config.max_value is not None:
+        return x.clamp(0.0, config.max_value)
+    return torch.clamp_min(x, 0.0)
+
+
+def pre_values(d: torch.Tensor, config: FusionConfig, at: tuple | None = None) -> torch.Tensor:
+    """x = offset + scale·d (d of N); with the direction lobe (`value_sh_degree` 1, d of N×4) x =
+    offset + scale·d₀ + value_sh_scale·Y₁·(dir·d₁…₃), dir the unit vectors from the Gaussians to
+    one view's camera, `at` = (means, camera centre) (`ChangeState.lobe_at`); the constant term
+    alone without one."""
+    if d.dim() == 1:
+        return config.value_offset + config.value_scale * d
+    x = config.value_offset + config.value_scale * d[:, 0]
+    if at is not None:
+        x = x + lobe_term(at[0], at[1], d[:, 1:], config.value_sh_scale * SH_C1)
+    return x
 
 
 def value_floor(config: FusionConfig) -> float:
@@ -196,8 +222,9 @@ class ChangeView:
 
 @dataclass
 class ChangeState:
-    """Per-round fusion state: frozen geometry, d (N), Adam moments, the views seen so far.
-    Picklable, so a later stage can continue refining from it."""
+    """Per-round fusion state: frozen geometry, d (N; N×4 with the direction lobe, its constant
+    term in column 0), Adam moments, the views seen so far. Picklable, so a later stage can
+    continue refining from it."""
 
     geometry: Gaussians
     config: FusionConfig
@@ -217,8 +244,8 @@ class ChangeState:
     def create(cls, gaussians: Gaussians, config: FusionConfig | None = None) -> "ChangeState":
         cfg = config or FusionConfig()
         geo = frozen_geometry(gaussians)
-        n = len(geo)
-        z = lambda: torch.zeros(n, dtype=torch.float32)  # noqa: E731
+        shape = (len(geo),) if cfg.value_sh_degree == 0 else (len(geo), 4)
+        z = lambda: torch.zeros(shape, dtype=torch.float32)  # noqa: E731
         return cls(geo, cfg, z(), z(), z(), 0, [], np.random.default_rng(cfg.seed),
                    ViewCache(cfg.hot_views, cfg.scratch_dir))
 
@@ -255,8 +282,14 @@ class ChangeState:
     def names(self) -> list[str]:
         return [v.name for v in self.views]
 
-    def values(self) -> torch.Tensor:
-        return change_values(self.d, self.config)
+    def values(self, i: int | None = None) -> torch.Tensor:
+        """c per Gaussian (slot), as view i sees it (with the direction lobe; without a view, its
+        constant term)."""
+        return change_values(self.d, self.config, None if i is None else self.lobe_at(self.views[i]))
+
+    def lobe_at(self, view: ChangeView) -> tuple | None:
+        """(means, camera centre) of `view` for the direction lobe (`pre_values`); None without it."""
+        return (self.geometry.means, view.camera.center) if self.d.dim() == 2 else None
 
     def ensure_splits(self) -> Splits:
         """The round's split log (created at the first split)."""
@@ -277,7 +310,7 @@ class ChangeState:
     def change_map(self, i: int) -> torch.Tensor:
         """m at view i (H×W, clamped to [0, 1])."""
         v = self.views[i]
-        return self.render(i, self.values()).clamp(0, 1).reshape(v.height, v.width)
+        return self.render(i, self.values(i)).clamp(0, 1).reshape(v.height, v.width)
 
     def view_support(self) -> torch.Tensor:
         """Per reference Gaussian, how many of the views so far see it with at least one pixel's
@@ -304,7 +337,7 @@ class ChangeState:
         alpha = self.reference_alpha(i) if self.config.support_views > 0 or self.config.min_reference_alpha > 0 \
             or self.config.alpha_floor < 1.0 else None
         if self.config.alpha_floor < 1.0:
-            m = (self.render(i, self.values()).reshape(v.height, v.width)
+            m = (self.render(i, self.values(i)).reshape(v.height, v.width)
                  / alpha.clamp_min(self.config.alpha_floor)).clamp(0.0, 1.0)
         else:
             m = self.change_map(i)
