@@ -48,6 +48,8 @@ def loss_and_grad_sparse(view: ChangeView, d: torch.Tensor, config: FusionConfig
     """L_SSF at `view` and ∂L/∂d by sparse products (explicit gradient); `extra`: the view's
     (D, Dᵀ) of split Gaussians (`ChangeState.split_matrices`); `at`: (means, camera centre) of
     the view (`ChangeState.lobe_at`) when d carries the direction lobe (N×4)."""
+    if d.dim() == 2 and at is None:
+        raise ValueError("d of N×4 carries the direction lobe: pass at=state.lobe_at(view)")
     x = pre_values(d, config, at)
     c = activate(x, config, lobe=d.dim() == 2)
     m = effective_render(view, c, extra)

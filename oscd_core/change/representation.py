@@ -23,8 +23,7 @@ import numpy as np
 import torch
 
 from ..camera import Camera
-from ..gaussians import C1 as SH_C1
-from ..gaussians import Gaussians
+from ..gaussians import C1 as SH_C1, Gaussians
 from ..render import BlendWeights
 from .config import FusionConfig
 from .densify import Splits, effective_render
