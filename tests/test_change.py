@@ -162,6 +162,12 @@ def test_direction_lobe_gradient_matches_autograd(wall_state):
     # the constant term alone is the view-independent value; without a view, values() gives it
     st.d = d
     assert torch.equal(st.values(), fusion.change_values(d[:, 0], st.config).clamp(max=1.0))
+    # a split child copies one value: online densification asks for degree 0, with a clear message
+    from oscd_core.errors import InputError
+
+    with pytest.raises(InputError, match="value_sh_degree"):
+        ChangeConfig.preset("cpu", {"fusion.split_min_fraction": 0.1})
+    assert ChangeConfig.preset("paper").fusion.value_sh_degree == 0
 
 
 def test_direction_lobe_keeps_a_patch_changed_from_one_view_only():
