@@ -24,13 +24,12 @@ import torch
 from tqdm.auto import tqdm
 
 from ..camera import Camera
-from ..gaussians import C1 as SH_C1
 from ..render import blend_weights, rasterize
 from .config import FusionConfig
 from .densify import effective_render, effective_transpose, split_step
 from .lobe import lobe_gradient
-from .representation import (ChangeState, ChangeView, activate, change_values, pre_values, ssf_loss,
-                             value_ceiling, value_floor)
+from .representation import (ChangeState, ChangeView, activate, change_values, lobe_weight, pre_values,
+                             ssf_loss, value_ceiling, value_floor)
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +69,7 @@ def loss_and_grad_sparse(view: ChangeView, d: torch.Tensor, config: FusionConfig
     live = x >= 0.0
     if config.max_value is not None:
         live &= x <= config.max_value
-    return float(loss), lobe_gradient(at[0], at[1], g_c * live, config.value_scale, config.value_sh_scale * SH_C1)
+    return float(loss), lobe_gradient(at[0], at[1], g_c * live, config.value_scale, lobe_weight(config))
 
 
 def loss_and_grad_autograd(state: ChangeState, view: ChangeView, d: torch.Tensor, backend: str = "torch"

@@ -61,8 +61,13 @@ def pre_values(d: torch.Tensor, config: FusionConfig, at: tuple | None = None) -
         return config.value_offset + config.value_scale * d
     x = config.value_offset + config.value_scale * d[:, 0]
     if at is not None:
-        x = x + lobe_term(at[0], at[1], d[:, 1:], config.value_sh_scale * SH_C1)
+        x = x + lobe_term(at[0], at[1], d[:, 1:], lobe_weight(config))
     return x
+
+
+def lobe_weight(config: FusionConfig) -> float:
+    """k of the direction lobe's term k·(dir·d₁…₃): value_sh_scale × the degree-1 SH constant."""
+    return config.value_sh_scale * SH_C1
 
 
 def value_floor(config: FusionConfig) -> float:
