@@ -19,11 +19,13 @@ torch.set_num_threads(1)
 
 def scene_setup(scene: Path) -> dict:
     """The `cpu` preset, the cached reference (dev: /work/cache/bench_update, 1500 iterations; lund_door
-    sites: /work/cache/real_refs, 700), GT masks, GT inference poses and the frames."""
+    sites: /work/cache/real_refs, 700; a long site, `<cache>/long/<scene>_n<N>`, its scene's), GT masks,
+    GT inference poses and the frames."""
     layout = SceneLayout.from_dir(scene, use_gt_poses=True)
     cfg = ChangeConfig.preset("cpu")
     real = "lund" in scene.name
-    cache = Path("/work/cache/real_refs" if real else "/work/cache/bench_update") / scene.name
+    name = scene.name.rsplit("_n", 1)[0] if scene.parent.name == "long" else scene.name
+    cache = Path("/work/cache/real_refs" if real else "/work/cache/bench_update") / name
     ref, index = build_reference(layout.reference_images, cache, layout.reference_model,
                                  train=train_config("cpu", 700) if real else "cpu", pose=cfg.pose, progress=False)
     gt = load_gt_masks(layout.gt_masks) if layout.gt_masks is not None else None

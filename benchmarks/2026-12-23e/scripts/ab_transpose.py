@@ -1,3 +1,6 @@
+"""Variants of Wᵀ's counting sort on a dev scene's 25 views (the GT cameras at 320×240), one process, one
+thread: the kernel before 1583db3, two serial ones, and the shipped one (`numba_backend.csr_transpose`);
+all give the same arrays (asserted). Usage: ab_transpose.py SCENE; prints the medians in ms."""
 import sys, time
 sys.path.insert(0, "/work/main/benchmarks/2026-12-23c/scripts")
 from common import render_setup
@@ -58,11 +61,16 @@ def tr_pack(crow, col, val, n_cols):
     return crow_t, col_t, val_t.view(np.float32)
 
 from numba import prange
+
+
 @njit(parallel=True, cache=False, nogil=True)
-def tr_chunk(crow, col, val, n_cols, n_chunks):
+def tr_before(crow, col, val, n_cols, n_chunks):
+    """Counting sort by column in `n_chunks` row blocks: one histogram per block, then
+    every block writes its entries from its own cursors, so the rows of every column
+    stay in increasing order (the same arrays as a serial counting sort)."""
     n_rows = crow.shape[0] - 1
     nnz = col.shape[0]
-    bounds = np.empty(n_chunks + 1, np.int64)
+    bounds = np.empty(n_chunks + 1, np.int64)      # row blocks of about equal nnz
     r = 0
     for c in range(n_chunks + 1):
         target = nnz * c // n_chunks
@@ -70,41 +78,33 @@ def tr_chunk(crow, col, val, n_cols, n_chunks):
             r += 1
         bounds[c] = r
     bounds[n_chunks] = n_rows
-    hist = np.zeros((n_chunks, n_cols + 1), np.int32)
+    hist = np.zeros((n_chunks, n_cols + 1), np.int64)
     for c in prange(n_chunks):
-        h = hist[c]
         for q in range(crow[bounds[c]], crow[bounds[c + 1]]):
-            h[col[q] + 1] += 1
+            hist[c, col[q] + 1] += 1
     crow_t = np.zeros(n_cols + 1, np.int64)
     for g in range(n_cols):
         tot = 0
         for c in range(n_chunks):
             tot += hist[c, g + 1]
         crow_t[g + 1] = crow_t[g] + tot
-    for g in range(n_cols):
+    for g in range(n_cols):                        # hist[c, g] := start of block c in column g
         start = crow_t[g]
         for c in range(n_chunks):
             h = hist[c, g + 1]
             hist[c, g] = start
             start += h
-    vi = val.view(np.int32)
-    packed = np.empty(nnz, np.int64)
-    for c in prange(n_chunks):
-        cur = hist[c]
-        for rr in range(bounds[c], bounds[c + 1]):
-            hi = np.int64(rr) << 32
-            for q in range(crow[rr], crow[rr + 1]):
-                k = col[q]
-                z = cur[k]
-                packed[z] = hi | (np.int64(vi[q]) & 0xFFFFFFFF)
-                cur[k] = z + 1
     col_t = np.empty(nnz, np.int32)
-    val_t = np.empty(nnz, np.int32)
-    for z in prange(nnz):
-        p = packed[z]
-        col_t[z] = np.int32(p >> 32)
-        val_t[z] = np.int32(p & 0xFFFFFFFF)
-    return crow_t, col_t, val_t.view(np.float32)
+    val_t = np.empty(nnz, val.dtype)
+    for c in prange(n_chunks):
+        for rr in range(bounds[c], bounds[c + 1]):
+            for q in range(crow[rr], crow[rr + 1]):
+                z = hist[c, col[q]]
+                col_t[z] = rr
+                val_t[z] = val[q]
+                hist[c, col[q]] = z + 1
+    return crow_t, col_t, val_t
+
 
 det, cfg, cams = render_setup(Path(sys.argv[1]))
 g = det.gaussians; mw = cfg.fusion.min_weight
@@ -115,12 +115,15 @@ for cam in cams:
     a = csr.transpose()
     b = tr32(csr.crow, csr.col, csr.val, csr.n_gaussians)
     assert all(np.array_equal(x, y) for x, y in zip(a, b))
-    d = tr_chunk(csr.crow, csr.col, csr.val, csr.n_gaussians, 1)
-    assert all(np.array_equal(x, y) for x, y in zip(a, d))
-    d = tr_chunk(csr.crow, csr.col, csr.val, csr.n_gaussians, 3)
-    assert all(np.array_equal(x, y) for x, y in zip(a, d))
+    for blocks in (1, 3):
+        d = tr_before(csr.crow.astype(np.int64), csr.col, csr.val, csr.n_gaussians, blocks)
+        assert all(np.array_equal(x, y) for x, y in zip(a, d))
     c = tr_pack(csr.crow, csr.col, csr.val, csr.n_gaussians)
     assert all(np.array_equal(x, y) for x, y in zip(a, c))
-    for name, f in (("old", lambda: csr.transpose()), ("new", lambda: tr32(csr.crow, csr.col, csr.val, csr.n_gaussians)), ("chunk", lambda: tr_chunk(csr.crow, csr.col, csr.val, csr.n_gaussians, 1)), ("pack", lambda: tr_pack(csr.crow, csr.col, csr.val, csr.n_gaussians))):
+    variants = (("before (d22cb8d)", lambda: tr_before(csr.crow, csr.col, csr.val, csr.n_gaussians, 1)),
+                ("serial, int32 cursors", lambda: tr32(csr.crow, csr.col, csr.val, csr.n_gaussians)),
+                ("chunked, packed (shipped)", lambda: csr.transpose()),
+                ("serial, packed", lambda: tr_pack(csr.crow, csr.col, csr.val, csr.n_gaussians)))
+    for name, f in variants:
         t0 = time.perf_counter(); f(); T.setdefault(name, []).append((time.perf_counter() - t0) * 1e3)
 print({k: round(float(np.median(v)), 2) for k, v in T.items()})

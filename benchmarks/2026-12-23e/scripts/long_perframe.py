@@ -1,32 +1,31 @@
-"""Per-frame online P/R/F1 and pairwise P/R/F1 along the 1000-frame s15 round (GT poses, cpu preset)."""
-import sys, json
+"""Per-frame online and pairwise (C > 1) true / false positives and misses along a round (GT poses, the
+`cpu` preset as it was before the direction lobe, sequential). Usage: long_perframe.py SITE OUT.json,
+e.g. the 1000-frame s15 site /work/cache/bench_update/long/bench_outdoor_360_s15_n1000."""
+import json, os, sys
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../2026-12-23c/scripts"))
+from common import scene_setup            # noqa: E402
 from pathlib import Path
-import numpy as np, torch
-torch.set_num_threads(1)
-from oscd_core.change.online import OnlineDetector, detect_online, frames_from_folder
-from oscd_core.change.config import ChangeConfig
-from oscd_core.change.scene import SceneLayout
-from oscd_core.recon.reference import build_reference
-from oscd_core.io import load_gt_masks, read_colmap_model
-site = Path(sys.argv[1]); out = Path(sys.argv[2])
-cfg = ChangeConfig.preset("cpu", {"keep_cues": True})
-layout = SceneLayout.from_dir(site, use_gt_poses=True)
-ref, index = build_reference(layout.reference_images, Path("/work/cache/bench_update/bench_outdoor_360_s15"), layout.reference_model,
-                             train="cpu", pose=cfg.pose, progress=False)
-gt = load_gt_masks(layout.gt_masks)
-model = read_colmap_model(site / "inference_scene" / "sparse_gt")
-poses = {Path(n).stem: c for n, c in model.cameras.items()}
-frames = frames_from_folder(layout.inference_images, next(iter(poses.values())))
-det = OnlineDetector(ref, index, cfg)
+
+import numpy as np
+
+from oscd_core.change.online import OnlineDetector, detect_online
+from oscd_core.config import apply_overrides
+
+site, out = Path(sys.argv[1]), Path(sys.argv[2])
+su = scene_setup(site)
+cfg = apply_overrides(su["cfg"], {"keep_cues": True, "fusion.value_sh_degree": 0})
+det = OnlineDetector(su["ref"], su["index"], cfg)
+
+
+def counts(m, g):
+    return [int((m & g).sum()), int((m & ~g).sum()), int((~m & g).sum())]
+
+
 rows = []
-def cnt(m, g): return [int((m & g).sum()), int((m & ~g).sum()), int((~m & g).sum())]
-for r in detect_online(ref, index, frames, cfg, detector=det, poses=poses, progress=False, sequential=True):
-    g = gt[r.name].astype(bool)
-    comb = r.cues["combined"] if isinstance(r.cues, dict) else r.cues.combined
-    comb = np.asarray(comb).reshape(g.shape)
-    pw = comb > cfg.baselines.pairwise_threshold
-    rows.append({"name": r.name, "online": cnt(r.mask, g), "pairwise": cnt(pw, g), "gt": int(g.sum())})
-    r.cues = None
-    if len(rows) % 100 == 0:
-        print(len(rows), flush=True)
+for r in detect_online(su["ref"], su["index"], su["frames"], cfg, detector=det, poses=su["poses"], progress=False,
+                       sequential=True):
+    g = su["gt"][r.name].astype(bool)
+    pairwise = np.asarray(r.cues["combined"]).reshape(g.shape) > cfg.baselines.pairwise_threshold
+    rows.append({"name": r.name, "online": counts(r.mask, g), "pairwise": counts(pairwise, g), "gt": int(g.sum())})
+    r.cues = None      # the round's results are kept: drop each frame's cue maps once scored
 out.write_text(json.dumps(rows))

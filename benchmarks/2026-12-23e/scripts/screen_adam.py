@@ -1,18 +1,17 @@
 """Screen: Adam's bias correction per Gaussian (each Gaussian's optimiser starts at its first
-nonzero gradient) vs the global one. GT poses, cpu preset, sequential loop. Variants by env VARIANTS."""
-import os, sys, json, time, math
-sys.path.insert(0, "/work/main/benchmarks/2026-12-23c/scripts")
+nonzero gradient) and lazy Adam, vs the global one. GT poses, cpu preset, sequential loop (`screen.py`).
+Usage: screen_adam.py OUT.json SCENE...; env VARIANTS (global,local,lazy)."""
+import contextlib, os, sys
 from pathlib import Path
-import numpy as np, torch
+import torch
 torch.set_num_threads(1)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from screen import screen                 # noqa: E402
+
+#: these screens ran before the direction lobe was the `cpu` preset's default
+BEFORE_LOBE = {"fusion.value_sh_degree": 0}
 from oscd_core.change import fusion as F
 from oscd_core.change.representation import value_floor, value_ceiling
-from oscd_core.change.online import OnlineDetector, detect_online, frames_from_folder
-from oscd_core.change.config import ChangeConfig
-from oscd_core.change.scene import SceneLayout
-from oscd_core.recon.reference import build_reference
-from oscd_core.eval.detect import scores, train_config
-from oscd_core.io import load_gt_masks, read_colmap_model
 
 orig = F.adam_update
 
@@ -62,40 +61,18 @@ def adam_lazy(state, grad):
         state.d.clamp_(max=value_ceiling(cfg))
 
 VARIANTS = {"global": orig, "local": adam_local, "lazy": adam_lazy}
-out_path = Path(sys.argv[1]); scenes = sys.argv[2:]
-variants = os.environ.get("VARIANTS", "global,local").split(",")
-rows = json.loads(out_path.read_text())["scenes"] if out_path.exists() else {}
-for scene in scenes:
-    scene = Path(scene)
-    real = "lund" in scene.name
-    refname = scene.name.split("_n")[0] if "_n1000" in scene.name else scene.name
-    cache = Path("/work/cache/real_refs" if real else "/work/cache/bench_update") / refname
-    cfg = ChangeConfig.preset("cpu")
-    layout = SceneLayout.from_dir(scene, use_gt_poses=True)
-    ref, index = build_reference(layout.reference_images, cache, layout.reference_model,
-                                 train=train_config("cpu", 700) if real else "cpu", pose=cfg.pose, progress=False)
-    gt = load_gt_masks(layout.gt_masks) if layout.gt_masks is not None else None
-    model = read_colmap_model(scene / "inference_scene" / "sparse_gt")
-    poses = {Path(n).stem: c for n, c in model.cameras.items()}
-    for v in variants:
-        key = f"{scene.name}/{v}"
-        if key in rows:
-            continue
-        F.adam_update = VARIANTS[v]
-        t0 = time.time()
-        frames = frames_from_folder(layout.inference_images, next(iter(poses.values())))
-        det = OnlineDetector(ref, index, cfg)
-        online = {r.name: r.mask for r in detect_online(ref, index, frames, cfg, detector=det, poses=poses,
-                                                        progress=False, sequential=True)}
-        res = {"online": scores(online, gt) if gt else None}
-        del online
-        refined = det.refine()
-        res["refined"] = scores(refined, gt) if gt else None
-        if gt is None:
-            res["flagged_refined"] = float(np.mean([m.mean() for m in refined.values()]))
-        res["seconds"] = time.time() - t0
-        rows[key] = res
-        F.adam_update = orig
-        print(key, {k: round(x["f1"], 4) if isinstance(x, dict) else x for k, x in res.items()}, flush=True)
-        out_path.write_text(json.dumps({"scenes": rows}, indent=1))
-        del det, refined
+
+
+def patched(fn):
+    @contextlib.contextmanager
+    def ctx():
+        F.adam_update = fn
+        try:
+            yield
+        finally:
+            F.adam_update = orig
+    return ctx
+
+
+names = os.environ.get("VARIANTS", "global,local").split(",")
+screen(Path(sys.argv[1]), sys.argv[2:], {v: patched(VARIANTS[v]) for v in names}, overrides=BEFORE_LOBE)

@@ -1,19 +1,20 @@
-"""Screen: view-dependent change values (a degree-1 SH lobe per Gaussian) against the constant one.
+"""Screen: view-dependent change values (a degree-1 SH lobe per Gaussian) against the constant one,
+by a patched fusion step (before the project had `fusion.value_sh_degree`).
 c_v(g) = clamp(0.5 + 0.282·d0 + Y1·(dir_v(g)·d1) [· k], 0, 1), dir_v(g) the unit vector from the Gaussian to
-view v's camera centre. GT poses, cpu preset, sequential. Env: VARIANTS (e.g. base,sh1), SHSCALE, SHDECAY."""
-import os, sys, json, time, math
+view v's camera centre. GT poses, cpu preset, sequential (`screen.py`). Usage: screen_sh.py OUT.json SCENE...;
+env VARIANTS (e.g. base,sh1), SHSCALE, SHDECAY, TAG (appended to the sh1 rows' key)."""
+import contextlib, math, os, sys
 from pathlib import Path
-import numpy as np, torch
+import torch
 torch.set_num_threads(1)
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from screen import screen                 # noqa: E402
+
+#: these screens ran before the direction lobe was the `cpu` preset's default
+BEFORE_LOBE = {"fusion.value_sh_degree": 0}
 from oscd_core.change import fusion as F
 from oscd_core.change import representation as R
 from oscd_core.change.representation import value_floor, value_ceiling
-from oscd_core.change.online import OnlineDetector, detect_online, frames_from_folder
-from oscd_core.change.config import ChangeConfig
-from oscd_core.change.scene import SceneLayout
-from oscd_core.recon.reference import build_reference
-from oscd_core.eval.detect import scores, train_config
-from oscd_core.io import load_gt_masks, read_colmap_model
 
 Y1 = 0.4886025119029199 * float(os.environ.get("SHSCALE", "1"))
 DECAY = float(os.environ.get("SHDECAY", "0"))
@@ -73,40 +74,18 @@ def map_sh(self, i):
     c = x_of(self, v).clamp(0.0, 1.0)
     return torch.mv(v.matrices()[0], c).clamp(0, 1).reshape(v.height, v.width)
 
-out_path = Path(sys.argv[1]); scenes = sys.argv[2:]
-variants = os.environ.get("VARIANTS", "base,sh1").split(",")
-tag = os.environ.get("TAG", "")
-rows = json.loads(out_path.read_text())["scenes"] if out_path.exists() else {}
-for scene in scenes:
-    scene = Path(scene)
-    real = "lund" in scene.name
-    refname = scene.name.split("_n")[0] if "_n1000" in scene.name else scene.name
-    cache = Path("/work/cache/real_refs" if real else "/work/cache/bench_update") / refname
-    cfg = ChangeConfig.preset("cpu")
-    layout = SceneLayout.from_dir(scene, use_gt_poses=True)
-    ref, index = build_reference(layout.reference_images, cache, layout.reference_model,
-                                 train=train_config("cpu", 700) if real else "cpu", pose=cfg.pose, progress=False)
-    gt = load_gt_masks(layout.gt_masks) if layout.gt_masks is not None else None
-    model = read_colmap_model(scene / "inference_scene" / "sparse_gt")
-    poses = {Path(n).stem: c for n, c in model.cameras.items()}
-    for var in variants:
-        key = f"{scene.name}/{var}{tag if var != 'base' else ''}"
-        if key in rows:
-            continue
-        if var == "sh1":
-            F.fusion_step, R.ChangeState.change_map = step_sh, map_sh
-        t0 = time.time()
-        frames = frames_from_folder(layout.inference_images, next(iter(poses.values())))
-        det = OnlineDetector(ref, index, cfg)
-        online = {r.name: r.mask for r in detect_online(ref, index, frames, cfg, detector=det, poses=poses,
-                                                        progress=False, sequential=True)}
-        refined = det.refine()
-        res = {"online": scores(online, gt) if gt else None, "refined": scores(refined, gt) if gt else None}
-        if gt is None:
-            res["flagged"] = [float(np.mean([m.mean() for m in online.values()])), float(np.mean([m.mean() for m in refined.values()]))]
-        res["seconds"] = time.time() - t0
+
+@contextlib.contextmanager
+def lobe():
+    F.fusion_step, R.ChangeState.change_map = step_sh, map_sh
+    try:
+        yield
+    finally:
         F.fusion_step, R.ChangeState.change_map = orig_step, orig_map
-        rows[key] = res
-        print(key, {k: round(x["f1"], 4) if isinstance(x, dict) else x for k, x in res.items()}, flush=True)
-        out_path.write_text(json.dumps({"scenes": rows}, indent=1))
-        del det, refined, online
+
+
+tag = os.environ.get("TAG", "")
+wanted = os.environ.get("VARIANTS", "base,sh1").split(",")
+variants = {"base": contextlib.nullcontext, "sh1": lobe}
+screen(Path(sys.argv[1]), sys.argv[2:], {k + (tag if k != "base" else ""): variants[k] for k in wanted},
+       overrides=BEFORE_LOBE)
