@@ -222,6 +222,38 @@ def test_sparse_path_matches_autograd_rasteriser(wall_state):
     assert masks["sparse"].any()
 
 
+@pytest.mark.parametrize("settings", [
+    {}, {"regulariser": False}, {"project_values": True, "max_value": 1.0},
+    {"value_sh_degree": 1, "project_values": True, "max_value": 1.0}, {"value_sh_degree": 1},
+])
+def test_compiled_fusion_step_is_the_torch_step(wall_state, settings):
+    """`fusion_step` on the sparse path runs the compiled step (`change.step`); over 60 steps
+    from values that exercise both clamps it keeps d, both Adam moments and the loss of the
+    torch step (`loss_and_grad_sparse` then `adam_update`) to float32 rounding."""
+    from oscd_core.change import step
+
+    g, cams, cues = wall_state
+    st = _state(g, cams, cues, **settings)
+    st.d = torch.from_numpy(np.random.default_rng(3).normal(0, 1.5, tuple(st.d.shape)).astype(np.float32))
+    x = fusion.pre_values(st.d, st.config, st.lobe_at(st.views[0]))
+    assert bool((x < 0).any()) and bool((x > 1).any())
+    assert step.available(st, st.views[0], None)
+    fast, ref = st.fork(), st.fork()
+    for k in range(60):
+        v = ref.views[k % len(cams)]
+        lr, gr = fusion.loss_and_grad_sparse(v, ref.d, ref.config, at=ref.lobe_at(v))
+        fusion.adam_update(ref, gr)
+        lf = fusion.fusion_step(fast, k % len(cams))
+        assert lf == pytest.approx(lr, rel=1e-5, abs=1e-7)
+    assert fast.step == ref.step == 60
+    moved = float((ref.d - st.d).abs().max())
+    assert moved > 0.01                                          # the steps did something
+    for a, b, rel in ((fast.d, ref.d, 1e-5), (fast.exp_avg, ref.exp_avg, 1e-4), (fast.exp_avg_sq, ref.exp_avg_sq, 1e-4)):
+        assert float(b.abs().max()) > 0 and float((a - b).abs().max()) <= rel * float(b.abs().max()), settings
+    if settings.get("max_value"):
+        assert float(fast.d[..., 0].max() if fast.d.dim() == 2 else fast.d.max()) <= fusion.value_ceiling(fast.config) + 1e-6
+
+
 def test_online_render_backends_give_the_same_views(wall_state):
     """The numba and torch renders of R_ref give the same view; with `render_stop` (the cpu
     preset) the numba one keeps W_view and its colour moves by less than min_weight."""
@@ -480,14 +512,24 @@ def _guided_reference(guide: np.ndarray, p: np.ndarray, r: int, eps: float) -> n
 
 
 def test_guided_filter_matches_the_filter_written_window_by_window():
-    from oscd_core.change.snap import guided_filter
+    from oscd_core.change.snap import fast_guided_filter, guided_filter
 
     rng = np.random.default_rng(0)
     guide = rng.random((2, 11, 13))
     p = (rng.random((11, 13)) > 0.6).astype(np.float64)
     p[:, :4] = 0.0                                  # windows with one value only: the skipped solves
-    got = guided_filter(torch.from_numpy(guide), torch.from_numpy(p), 2, 1e-2).numpy()
-    np.testing.assert_allclose(got, _guided_reference(guide, p, 2, 1e-2), atol=1e-9)
+    want = _guided_reference(guide, p, 2, 1e-2)
+    np.testing.assert_allclose(guided_filter(torch.from_numpy(guide), torch.from_numpy(p), 2, 1e-2).numpy(), want,
+                               atol=1e-9)
+    np.testing.assert_allclose(fast_guided_filter(guide, p, 2, 1e-2), want, atol=1e-9)
+    # the compiled fast filter (shrunk, enlarged back) is the torch one, on sizes the shrinking does not divide
+    for C, h, w, r, sub in ((6, 61, 83, 6, 2), (6, 50, 47, 7, 3), (3, 33, 29, 6, 2)):
+        g = rng.random((C, h, w))
+        p = np.zeros((h, w))
+        p[h // 4:h // 2 + 5, w // 3:w // 2 + 7] = 1.0
+        want = guided_filter(torch.from_numpy(g), torch.from_numpy(p), r, 1e-4, sub).numpy()
+        assert np.abs(want).max() > 0.5
+        np.testing.assert_allclose(fast_guided_filter(g, p, r, 1e-4, sub), want, atol=1e-9)
 
 
 def test_snapped_masks_follow_the_outline_in_the_frame_or_in_the_render():
@@ -513,6 +555,8 @@ def test_snapped_masks_follow_the_outline_in_the_frame_or_in_the_render():
         guide = edge_guide(frame, render)
         for sub in (1, 2):
             assert iou(snap_mask(wide, guide, 6, 1e-4, subsample=sub), square) > 0.85 > 0.7 > iou(wide, square)
+            assert np.array_equal(snap_mask(wide, guide, 6, 1e-4, subsample=sub),
+                                  snap_mask(wide, guide, 6, 1e-4, subsample=sub, compiled=False))
             assert iou(snap_mask(narrow, guide, 6, 1e-4, subsample=sub), square) > iou(narrow, square) + 0.04
         assert not snap_mask(np.zeros((Hh, Ww), bool), guide, 6, 1e-4, subsample=1).any()
         small = np.zeros((Hh, Ww), bool)

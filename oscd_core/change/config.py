@@ -182,6 +182,9 @@ class FusionConfig(BaseModel):
                                       "online round's and its refinement's budget, (n_iter + "
                                       "refine_steps_per_view) × the views)")
     path: Literal["sparse", "autograd"] = Field("sparse", description="sparse blending weights or the rasteriser")
+    compiled: bool = Field(True, description="the sparse path's fusion step (`change.step`) and the masks' edge "
+                           "snap run as compiled kernels (False: their torch forms, the references the kernels are "
+                           "tested against; for benchmarks). Both give the same figures to float rounding")
     min_weight: float = Field(1e-3, description="blending weights below this are dropped from W_view (the "
                               "sparse path's one approximation of the rasteriser). The cpu/gpu presets use 3e-3: "
                               "83 % of the entries at 1e-3 (0.7 % of the weight), so the fusion steps, the "

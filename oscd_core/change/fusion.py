@@ -30,6 +30,7 @@ from .densify import effective_render, effective_transpose, split_step
 from .lobe import lobe_gradient
 from .representation import (ChangeState, ChangeView, activate, change_values, lobe_weight, pre_values,
                              ssf_loss, value_ceiling, value_floor)
+from .step import available as fused_available, fused_step
 
 log = logging.getLogger(__name__)
 
@@ -107,11 +108,16 @@ def adam_update(state: ChangeState, grad: torch.Tensor) -> None:
 
 
 def fusion_step(state: ChangeState, i: int, path: str | None = None, backend: str = "torch") -> float:
-    """One Adam step of L_SSF at view i; returns the loss."""
+    """One Adam step of L_SSF at view i; returns the loss. The sparse path runs compiled
+    (`step.fused_step`) unless Gaussians were split; `loss_and_grad_sparse` then `adam_update`
+    is the same step in torch, its reference."""
     path = path or state.config.path
     view = state.views[i]
     if path == "sparse":
-        loss, g = loss_and_grad_sparse(view, state.d, state.config, state.split_matrices(i), state.lobe_at(view))
+        extra = state.split_matrices(i)
+        if fused_available(state, view, extra):
+            return fused_step(state, view)
+        loss, g = loss_and_grad_sparse(view, state.d, state.config, extra, state.lobe_at(view))
     elif path == "autograd":
         loss, g = loss_and_grad_autograd(state, view, state.d, backend)
     else:

@@ -6,7 +6,9 @@ guided filter (He, Sun and Tang, ECCV 2010) of the binary mask, with the frame a
 stacked as a 6-channel guide, moves that boundary onto the nearest edge of either image: an added
 object's outline is an edge of the frame, a removed one's an edge of the render. In each window
 the filter fits the mask as an affine function of the guide's colours, so a window that straddles
-an edge splits along it; the snapped mask is the filter's output above 0.5.
+an edge splits along it; the snapped mask is the filter's output above 0.5. `guided_filter` is the
+filter in torch (the reference); `snap_mask` runs its compiled form (`_fast_guided`, float64
+throughout), which took a sixth of the time on the dev scenes' masks.
 """
 
 from __future__ import annotations
@@ -16,6 +18,11 @@ import torch
 import torch.nn.functional as F
 
 from ..io import to_uint8
+
+try:
+    from numba import njit
+except ImportError:  # pragma: no cover - numba is a dependency
+    njit = None
 
 
 def edge_guide(image: np.ndarray, render: np.ndarray) -> torch.Tensor:
@@ -70,13 +77,148 @@ def guided_filter(guide: torch.Tensor, p: torch.Tensor, radius: int, eps: float,
     return (ab[:C] * full).sum(0) + ab[C]
 
 
+if njit is not None:
+    @njit(cache=True, nogil=True, error_model="numpy")
+    def _box2d(x, y, r, out):
+        """out = the mean of x·y (H×W float64 each) over (2r+1)² windows, borders replicated."""
+        H, W = x.shape
+        k = 2 * r + 1
+        rows = np.empty((H, W))
+        pre = np.empty(W + 2 * r + 1)
+        for i in range(H):                                   # along rows
+            pre[0] = 0.0
+            for j in range(W + 2 * r):
+                jj = min(max(j - r, 0), W - 1)
+                pre[j + 1] = pre[j] + x[i, jj] * y[i, jj]
+            for j in range(W):
+                rows[i, j] = pre[j + k] - pre[j]
+        cols = np.empty((H + 2 * r + 1, W))                 # along columns: prefix sums of whole rows
+        cols[0] = 0.0
+        for i in range(H + 2 * r):
+            src = min(max(i - r, 0), H - 1)
+            for j in range(W):
+                cols[i + 1, j] = cols[i, j] + rows[src, j]
+        for i in range(H):
+            for j in range(W):
+                out[i, j] = (cols[i + k, j] - cols[i, j]) / (k * k)
+
+    @njit(cache=True, nogil=True, error_model="numpy")
+    def _area(x, oh, ow):
+        """Area (adaptive average) resampling of x (C×H×W) to C×oh×ow, torch's cell bounds."""
+        C, H, W = x.shape
+        out = np.zeros((C, oh, ow))
+        for c in range(C):
+            for i in range(oh):
+                y0, y1 = (i * H) // oh, -((-(i + 1) * H) // oh)
+                for j in range(ow):
+                    x0, x1 = (j * W) // ow, -((-(j + 1) * W) // ow)
+                    acc = 0.0
+                    for y in range(y0, y1):
+                        for xx in range(x0, x1):
+                            acc += x[c, y, xx]
+                    out[c, i, j] = acc / ((y1 - y0) * (x1 - x0))
+        return out
+
+    @njit(cache=True, nogil=True, error_model="numpy")
+    def _fast_guided(full, p_full, radius, eps, s):
+        """`guided_filter(full, p_full, …, subsample=s)` in float64; `radius` already divided by s."""
+        C, H, W = full.shape
+        if s > 1:
+            oh, ow = max(1, H // s), max(1, W // s)
+            guide = _area(full, oh, ow)
+            p = _area(p_full.reshape(1, H, W), oh, ow)[0]
+        else:
+            oh, ow = H, W
+            guide, p = full, p_full
+        r = radius
+        one = np.ones((oh, ow))
+        mean_i = np.empty((C, oh, ow))
+        cov_ip = np.empty((C, oh, ow))
+        mean_p = np.empty((oh, ow))
+        _box2d(p, one, r, mean_p)
+        for c in range(C):
+            _box2d(guide[c], one, r, mean_i[c])
+            _box2d(guide[c], p, r, cov_ip[c])
+        band = np.zeros((oh, ow), np.bool_)
+        for y in range(oh):
+            for x in range(ow):
+                t = 0.0
+                for c in range(C):
+                    cov_ip[c, y, x] -= mean_i[c, y, x] * mean_p[y, x]
+                    t += abs(cov_ip[c, y, x])
+                band[y, x] = t > 0
+        sig = np.empty((C, C, oh, ow))                       # the upper triangle is used
+        for c in range(C):
+            for e in range(c, C):
+                _box2d(guide[c], guide[e], r, sig[c, e])
+                for y in range(oh):
+                    for x in range(ow):
+                        sig[c, e, y, x] -= mean_i[c, y, x] * mean_i[e, y, x]
+        ab = np.zeros((C + 1, oh, ow))
+        L = np.empty((C, C))
+        z = np.empty(C)
+        for y in range(oh):
+            for x in range(ow):
+                if band[y, x]:                               # (Σ + eps·Id) a = cov(I, p) by Cholesky
+                    for c in range(C):
+                        for e in range(c + 1):
+                            v = sig[e, c, y, x] + (eps if e == c else 0.0)
+                            for f in range(e):
+                                v -= L[c, f] * L[e, f]
+                            L[c, e] = np.sqrt(v) if e == c else v / L[e, e]
+                    for c in range(C):
+                        v = cov_ip[c, y, x]
+                        for f in range(c):
+                            v -= L[c, f] * z[f]
+                        z[c] = v / L[c, c]
+                    for c in range(C - 1, -1, -1):
+                        v = z[c]
+                        for f in range(c + 1, C):
+                            v -= L[f, c] * ab[f, y, x]
+                        ab[c, y, x] = v / L[c, c]
+                b = mean_p[y, x]
+                for c in range(C):
+                    b -= ab[c, y, x] * mean_i[c, y, x]
+                ab[C, y, x] = b
+        for c in range(C + 1):
+            _box2d(ab[c].copy(), one, r, ab[c])
+        xa, xb, wxs = np.empty(W, np.int64), np.empty(W, np.int64), np.empty(W)
+        for x in range(W):                                   # bilinear (align_corners False) onto the full guide
+            sx = max((x + 0.5) * ow / W - 0.5, 0.0) if s > 1 else float(x)
+            xa[x] = int(sx)
+            xb[x], wxs[x] = min(xa[x] + 1, ow - 1), sx - xa[x]
+        out = np.zeros((H, W))
+        row = np.empty(ow)
+        for y in range(H):
+            sy = max((y + 0.5) * oh / H - 0.5, 0.0) if s > 1 else float(y)
+            y0 = int(sy)
+            y1, wy = min(y0 + 1, oh - 1), sy - y0
+            for c in range(C + 1):
+                for j in range(ow):
+                    row[j] = (1 - wy) * ab[c, y0, j] + wy * ab[c, y1, j]
+                for x in range(W):
+                    v = (1 - wxs[x]) * row[xa[x]] + wxs[x] * row[xb[x]]
+                    out[y, x] += v * (full[c, y, x] if c < C else 1.0)
+        return out
+else:  # pragma: no cover
+    _fast_guided = None
+
+
+def fast_guided_filter(guide: np.ndarray, p: np.ndarray, radius: int, eps: float, subsample: int = 1) -> np.ndarray:
+    """`guided_filter` compiled, in float64: `guide` C×H×W, `p` H×W (numpy)."""
+    radius = max(1, round(radius / subsample)) if subsample > 1 else radius
+    return _fast_guided(np.ascontiguousarray(guide, np.float64), np.ascontiguousarray(p, np.float64),
+                        int(radius), float(eps), int(subsample))
+
+
 def snap_mask(mask: np.ndarray, guide: torch.Tensor, radius: int, eps: float,
-              subsample: int | None = None) -> np.ndarray:
+              subsample: int | None = None, compiled: bool = True) -> np.ndarray:
     """`mask` (H×W bool) with its boundary snapped to the edges of `guide` (`edge_guide`, H·W·6
     uint8); `subsample` of the fast filter, by default radius // 3 (at least 1). Only the mask's
     bounding box, grown by what the two windows, the shrinking and the enlarging reach
     (2·radius + 3·subsample + 2 px), is filtered: the filter is 0 at every pixel outside it, so
-    without subsampling the result is the whole frame's exactly."""
+    without subsampling the result is the whole frame's exactly. `compiled`: the compiled filter
+    (`fast_guided_filter`), else the torch one."""
     if radius <= 0 or not mask.any():
         return mask
     subsample = max(1, radius // 3) if subsample is None else subsample
@@ -85,8 +227,12 @@ def snap_mask(mask: np.ndarray, guide: torch.Tensor, radius: int, eps: float,
     m = 2 * radius + 3 * subsample + 2
     y0, y1 = max(0, ys[0] - m), min(H, ys[-1] + m + 1)
     x0, x1 = max(0, xs[0] - m), min(W, xs[-1] + m + 1)
-    g = guide.reshape(H, W, -1)[y0:y1, x0:x1].permute(2, 0, 1).float() / 255.0
-    p = torch.from_numpy(np.ascontiguousarray(mask[y0:y1, x0:x1])).float()
+    g = guide.reshape(H, W, -1)[y0:y1, x0:x1].permute(2, 0, 1)
+    crop = np.ascontiguousarray(mask[y0:y1, x0:x1])
     out = np.zeros_like(mask)
-    out[y0:y1, x0:x1] = (guided_filter(g, p, radius, eps, subsample) > 0.5).numpy()
+    if compiled and _fast_guided is not None:
+        q = fast_guided_filter(g.numpy() / 255.0, crop, radius, eps, subsample)
+    else:
+        q = guided_filter(g.float() / 255.0, torch.from_numpy(crop).float(), radius, eps, subsample).numpy()
+    out[y0:y1, x0:x1] = q > 0.5
     return out
