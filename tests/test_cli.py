@@ -149,6 +149,10 @@ def test_set_option_errors_and_overrides(tmp_path, capsys):
                         "--set", "global_iterationz=450", capsys=capsys)
     assert_user_error(code, err, "global_iterationz")
     assert not (tmp_path / "camp").exists() and not (tmp_path / "c.json").exists()   # failed before any site
+    code, _, err = oscd("bench", "campaign", "--json", str(tmp_path / "c.json"), "--out", str(tmp_path / "camp"),
+                        "--detect-set", "fusion.value_sh_degree=7", capsys=capsys)
+    assert_user_error(code, err, "value_sh_degree")
+    assert not (tmp_path / "camp").exists() and not (tmp_path / "c.json").exists()
 
 
 @pytest.mark.parametrize("args, needle", [

@@ -167,6 +167,9 @@ def register_campaign(bench_app: typer.Typer) -> None:
         mode: str = typer.Option("both", "--mode", help="both | update | no-update: which campaigns to run"),
         sets: Optional[list[str]] = typer.Option(None, "--set", help="the update's setting KEY=VALUE (repeatable), "
                                                                      "e.g. --set global_iterations=450"),
+        detect_sets: Optional[list[str]] = typer.Option(None, "--detect-set", help="a detection setting "
+                                                        "SECTION.KEY=VALUE over the --settings' preset (repeatable), "
+                                                        "e.g. --detect-set fusion.value_sh_degree=0"),
     ) -> None:
         """A multi-round campaign with and without the scene update: per round F1 and stale-change rate."""
         import shutil
@@ -175,6 +178,7 @@ def register_campaign(bench_app: typer.Typer) -> None:
         from flows.demo import DEMO_PRESETS, run_rounds
         from oscd_core.synthetic import cached_site
         from oscd_core.update import UpdateConfig
+        from tasks.settings import change_config
 
         overrides = parse_assignments(sets)
         apply_overrides(UpdateConfig.preset(update_preset), overrides)          # fails before any training
@@ -187,6 +191,11 @@ def register_campaign(bench_app: typer.Typer) -> None:
         if demo_preset not in DEMO_PRESETS:
             raise InputError(f"unknown settings {demo_preset!r}; choose one of {sorted(DEMO_PRESETS)}")
         p = DEMO_PRESETS[demo_preset]
+        detect_overrides = parse_assignments(detect_sets, "--detect-set")
+        change = p["change"]
+        if detect_overrides:
+            change = {**({"preset": change} if isinstance(change, str) else change), **detect_overrides}
+            change_config(change)                                              # fails before any training
         out = out.resolve()
         site_id = "bench-site"
         prefect_env(str(out / "surveyed"))
@@ -194,14 +203,14 @@ def register_campaign(bench_app: typer.Typer) -> None:
         template = _survey_template(site_dir, out, site_id, p["train"])
         doc: dict = {"site": str(site_dir), "preset": preset, "seed": seed, "rounds": rounds,
                      "settings": demo_preset, "update_preset": update_preset, "update_overrides": overrides,
-                     "campaigns": {}}
+                     "detect_overrides": detect_overrides, "campaigns": {}}
         for name, update in modes[mode]:
             store = out / name
             if store.exists():
                 shutil.rmtree(store)
             shutil.copytree(template, store, ignore=shutil.ignore_patterns(".locks", ".prefect"))
             typer.echo(f"campaign {name} ...", err=True)
-            doc["campaigns"][name] = run_rounds(site_dir, store, site_id, p["change"], p["refine_steps"],
+            doc["campaigns"][name] = run_rounds(site_dir, store, site_id, change, p["refine_steps"],
                                                 update=update, update_preset=update_spec,
                                                 echo=lambda m: typer.echo(m, err=True))
             json_path.parent.mkdir(parents=True, exist_ok=True)
