@@ -188,24 +188,14 @@ class ChangeView:
         return cls(name, camera, cue.reshape(-1).float().contiguous(), t(csr.crow).int(), t(csr.col), t(csr.val),
                    t(crow_t).int(), t(col_t), t(val_t), csr.n_gaussians)
 
-    def _use(self) -> None:
-        """Marks the view as used in its `ViewCache` (read back first when it was spilled)."""
+    def matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(W, Wᵀ) as torch sparse CSR tensors (built once, not pickled). Marks the view as
+        used in its `ViewCache` (read back first when it was spilled)."""
         if self._cache is not None:
             if not self.hot:
                 self._cache.load(self)
             else:
                 self._cache.touch(self)
-
-    def csr_arrays(self) -> tuple[np.ndarray, ...]:
-        """(crow, col, val, crow_t, col_t, val_t) of W and Wᵀ as numpy arrays (views, no copy),
-        for compiled kernels; marks the view as used, as `matrices` does."""
-        self._use()
-        return tuple(getattr(self, a).numpy() for a in ("crow", "col", "val", "crow_t", "col_t", "val_t"))
-
-    def matrices(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(W, Wᵀ) as torch sparse CSR tensors (built once, not pickled). Marks the view as
-        used in its `ViewCache` (read back first when it was spilled)."""
-        self._use()
         if self._W is None:
             P, N = self.n_pixels, self.n_gaussians
             warnings.filterwarnings("ignore", message="Sparse (CSR tensor support|invariant checks)")
