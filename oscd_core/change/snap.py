@@ -42,6 +42,11 @@ def _box(x: torch.Tensor, r: int) -> torch.Tensor:
     return ((y[:, :, k:] - y[:, :, :-k]) / (k * k)).to(x.dtype)
 
 
+def _shrunk_radius(radius: int, subsample: int) -> int:
+    """The window radius on the guide shrunk `subsample` times (the fast guided filter)."""
+    return max(1, round(radius / subsample))
+
+
 def guided_filter(guide: torch.Tensor, p: torch.Tensor, radius: int, eps: float, subsample: int = 1) -> torch.Tensor:
     """He et al.'s guided filter of `p` (H×W) with a C×H×W `guide` (C ≥ 1): q = ā·I + b̄ with
     a = (Σ_I + eps·Id)⁻¹ cov(I, p) and b = p̄ − a·Ī per (2·radius+1)² window. `subsample` s > 1:
@@ -52,7 +57,7 @@ def guided_filter(guide: torch.Tensor, p: torch.Tensor, radius: int, eps: float,
         size = (max(1, guide.shape[1] // subsample), max(1, guide.shape[2] // subsample))
         guide = F.interpolate(guide[None], size=size, mode="area")[0]
         p = F.interpolate(p[None, None], size=size, mode="area")[0, 0]
-        radius = max(1, round(radius / subsample))
+        radius = _shrunk_radius(radius, subsample)
     C, H, W = guide.shape
     mean_i = _box(guide, radius)
     mean_p = _box(p[None], radius)[0]
@@ -206,7 +211,7 @@ else:  # pragma: no cover
 
 def fast_guided_filter(guide: np.ndarray, p: np.ndarray, radius: int, eps: float, subsample: int = 1) -> np.ndarray:
     """`guided_filter` compiled, in float64: `guide` C×H×W, `p` H×W (numpy)."""
-    radius = max(1, round(radius / subsample)) if subsample > 1 else radius
+    radius = _shrunk_radius(radius, subsample) if subsample > 1 else radius
     return _fast_guided(np.ascontiguousarray(guide, np.float64), np.ascontiguousarray(p, np.float64),
                         int(radius), float(eps), int(subsample))
 

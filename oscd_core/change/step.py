@@ -24,6 +24,8 @@ import math
 import numpy as np
 import torch
 
+from .representation import lobe_weight, value_ceiling, value_floor
+
 try:
     from numba import njit
 except ImportError:  # pragma: no cover - numba is a dependency
@@ -118,8 +120,6 @@ def available(state, view, extra) -> bool:
 def fused_step(state, view) -> float:
     """One Adam step of L_SSF at `view` on `state` (d, moments and step updated in place), the
     same step as `fusion.loss_and_grad_sparse` then `fusion.adam_update`; returns the loss."""
-    from .representation import lobe_weight, value_ceiling, value_floor
-
     cfg = state.config
     W, WT = view.matrices()
     n, f = view.n_gaussians, np.float32
