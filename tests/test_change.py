@@ -1111,6 +1111,8 @@ def test_spilled_views_give_the_same_masks_as_in_ram(wall_state, tmp_path):
     cache = spill.state.cache
     assert cache.folder is not None and cache.n_hot <= 2 and cache.stats["spilled"] >= len(frames) - 2
     assert cache.stats["loads"] > 0
+    assert sum(v.hot for v in spill.state.views) <= 2 + 1     # the last frame's eviction may still be written
+    cache.drain()
     assert sum(v.hot for v in spill.state.views) <= 2
     for n in online_ram:
         assert np.array_equal(online_ram[n], online_spill[n]), n
@@ -1171,7 +1173,8 @@ def test_heap_of_evicted_views_goes_back_to_the_os(wall_state, tmp_path, monkeyp
     assert spilled >= 8 and det.state.cache.stats["loads"] == 0 and len(trims) == spilled // 8
     online = len(trims)
     det.refine(40)
-    assert det.state.cache.stats["loads"] > 0 and 0 < len(trims) - online <= 5   # at most one per hot heap view
+    # at most one per heap view in RAM: the 5 hot ones and the last frame's, written while it was fused
+    assert det.state.cache.stats["loads"] > 0 and 0 < len(trims) - online <= 5 + 1
     assert all(v._mapped for v in det.state.views if v.hot and v._file is not None and "val" in v.__dict__)
 
 
@@ -1254,6 +1257,43 @@ def test_a_dropped_round_removes_its_scratch_folder_at_once(wall_state, tmp_path
         assert not folder.exists()
     finally:
         gc.enable()
+
+
+def test_spill_writes_overlap_the_next_frame_and_a_failed_one_keeps_its_view(wall_state, tmp_path, monkeypatch):
+    """Views are written by the spill thread while the next frame is fused: a view leaves RAM
+    once its file is written (at the next frame's eviction), one drawn again meanwhile stays;
+    a write that fails raises its ScratchError at the next frame and the view keeps its arrays."""
+    from oscd_core.change import spill
+    from oscd_core.change.spill import ScratchError
+
+    g, cams, _ = wall_state
+    frames, poses = _long_round(g, cams, 8)
+    threads, write = [], spill.ViewCache._write_file
+    monkeypatch.setattr(spill.ViewCache, "_write_file",
+                        staticmethod(lambda *a: (threads.append(threading.current_thread().name), write(*a))[1]))
+    det, _ = _run(g, frames, poses, 2, tmp_path)
+    cache = det.state.cache
+    assert len(threads) == cache.stats["spilled"] >= 8 - 2 and all(t.startswith("oscd-spill") for t in threads)
+    cache.drain()
+    assert not cache._writing
+    assert sum(v._file is not None for v in det.state.views) == cache.stats["spilled"]
+    assert sum(v.hot for v in det.state.views) <= 2
+    files = sorted(cache.folder.glob("*.bin"))
+    assert len(files) == cache.stats["spilled"]
+    assert sum(f.stat().st_size for f in files) == cache.stats["bytes_written"]
+    assert not any(cache.folder.glob(".*.tmp"))
+
+    def fail(folder, key, name, *a):
+        raise ScratchError(f"cannot spill view {name!r}: disk full")
+
+    monkeypatch.setattr(spill.ViewCache, "_write_file", staticmethod(fail))
+    more, more_poses = _long_round(g, cams, 4)
+    more = [Frame(f.image, f.camera, "g" + f.name) for f in more]
+    with pytest.raises(ScratchError, match="disk full"):
+        list(detect_online(g, None, more, det.config, detector=det,
+                           poses={"g" + k: c for k, c in more_poses.items()}, progress=False))
+    failed = [v for v in det.state.views if v._key in cache._writing]
+    assert failed and all(v.hot and v._file is None for v in failed)   # nothing lost
 
 
 def test_unwritable_scratch_folder_is_a_clear_error(wall_state, tmp_path):

@@ -211,7 +211,7 @@ class ChangeView:
     def __getstate__(self):
         cache = self._cache
         if cache is not None and cache.folder is not None and self._file is None and self.hot:
-            cache._write(self)            # a spilled round pickles its views by reference
+            cache.write_now(self)         # a spilled round pickles its views by reference
         s = dict(self.__dict__)
         s["_W"] = s["_WT"] = None
         if s.get("_file") is not None:
@@ -258,6 +258,9 @@ class ChangeState:
         and the reservoir of online draws (reservoir sampling: once full, view k replaces a
         random member with probability size/(k+1), so the members stay a uniform sample)."""
         k = len(self.views)
+        if self.cache is None:
+            self.cache = ViewCache(self.config.hot_views, self.config.scratch_dir)
+        self.cache.begin_frame()
         size = self.config.reservoir_views
         if size > 0:
             if len(self.reservoir) < size:
@@ -274,8 +277,6 @@ class ChangeState:
                     if self.views[i]._cache is not None:
                         self.views[i]._cache.release(self.views[i])
         if view._cache is None:
-            if self.cache is None:
-                self.cache = ViewCache(self.config.hot_views, self.config.scratch_dir)
             self.cache.register(view)
         self.views.append(view)
 

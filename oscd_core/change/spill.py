@@ -6,7 +6,9 @@ online steps sample any past frame, refinement samples all of them. `ViewCache` 
 most `fusion.hot_views` views' arrays in RAM (least recently used out first) and spills
 the others, once each, to a per-round scratch folder (one raw file per view, written
 atomically, immutable), from which a view is read back in one read the next time a step
-draws it. A view's metadata (name, camera, sizes, its file) always stays in RAM, so
+draws it. A spill thread writes them while the next frame is fused (the previous frame's
+writes are finished at the next eviction, so which views are in RAM never depends on its
+timing) and drops the written pages from the page cache. A view's metadata (name, camera, sizes, its file) always stays in RAM, so
 `ChangeState.views` stays a plain list and every reader of `view.cue` / `view.col` … is
 unchanged: `ChangeView.__getattr__` reloads the arrays of a spilled view on first use.
 The arrays come back bit-identical, so the masks are the same as with everything in RAM.
@@ -56,6 +58,8 @@ _POPULATE = getattr(mmap, "MAP_POPULATE", 0)
 #: the per-view arrays that are spilled (all other fields are metadata, kept in RAM)
 ARRAYS = ("cue", "crow", "col", "val", "crow_t", "col_t", "val_t", "guide")
 _ALIGN = 8
+#: at most this many views' writes in flight (their arrays stay in RAM until written)
+_MAX_WRITING = 8
 
 
 class ScratchError(OscdError):
@@ -89,6 +93,12 @@ class ViewCache:
         self._hot: OrderedDict[int, weakref.ref] = OrderedDict()
         self._pending: dict[int, Future] = {}
         self._pool: ThreadPoolExecutor | None = None
+        # spilled views being written by the spill thread: key -> (future, view, kept in RAM until then)
+        self._writing: dict[int, tuple[Future, weakref.ref, int]] = {}
+        self._generation = 0          # frames begun (`begin_frame`): the writes of one frame share one
+        self._writer: ThreadPoolExecutor | None = None
+        #: written files leave the page cache (fdatasync + POSIX_FADV_DONTNEED)
+        self.drop_written_pages = True
         self._lock = threading.Lock()
         self._heap_freed = 0          # heap-backed views evicted since the last release_free_memory
         self._finalizer: weakref.finalize | None = None
@@ -100,6 +110,11 @@ class ViewCache:
         view._nbytes = view_nbytes(view)
         self._next += 1
         self.touch(view)
+
+    def begin_frame(self) -> None:
+        """A new frame joins the round: writes submitted from now on may still be in flight
+        while it is fused; the earlier frames' are finished at its first eviction."""
+        self._generation += 1
 
     def touch(self, view: "ChangeView") -> None:
         """Mark `view` (hot) as just used; spill the least recently used beyond capacity."""
@@ -144,38 +159,94 @@ class ViewCache:
             log.info("round views spill to %s (%d hot views in RAM)", self.folder, self.capacity)
         return self.folder
 
-    def _write(self, view: "ChangeView") -> None:
-        folder = self._ensure_folder()
-        path = folder / f"{view._key:07d}.bin"
-        tmp = folder / f".{view._key:07d}.tmp"
+    @staticmethod
+    def _write_file(folder: Path, key: int, name: str, nbytes: int, arrays: list,
+                    drop_pages: bool) -> tuple[str, list, int]:
+        """Write one view's arrays to `folder` atomically (in the spill thread). With
+        `drop_pages` its pages leave the page cache once on disk, so a long round's tens of GB
+        of spilled views do not crowd the machine's memory; on this project's 2-core machine
+        such a write also took 10 ms of CPU per 24 MB view against 34 ms through the cache."""
+        path = folder / f"{key:07d}.bin"
+        tmp = folder / f".{key:07d}.tmp"
         layout, off = [], 0
         try:
             with open(tmp, "wb") as f:
-                for name in ARRAYS:
-                    a = np.ascontiguousarray(getattr(view, name).numpy())
+                for a_name, t in arrays:
+                    a = np.ascontiguousarray(t.numpy())
                     f.write(memoryview(a).cast("B"))
                     pad = (-a.nbytes) % _ALIGN
                     if pad:
                         f.write(b"\0" * pad)
-                    layout.append((name, a.dtype.str, int(a.size), off))
+                    layout.append((a_name, a.dtype.str, int(a.size), off))
                     off += a.nbytes + pad
+                f.flush()
+                if drop_pages:
+                    os.fdatasync(f.fileno())
+                    if hasattr(os, "posix_fadvise"):
+                        os.posix_fadvise(f.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
             os.replace(tmp, path)
         except OSError as exc:
             try:
                 tmp.unlink()
             except OSError:
                 pass
-            raise ScratchError(f"cannot spill view {view.name!r} ({view._nbytes / 1e6:.1f} MB) to the scratch "
+            raise ScratchError(f"cannot spill view {name!r} ({nbytes / 1e6:.1f} MB) to the scratch "
                                f"folder {folder}: {exc.strerror or exc}; free space there or point "
                                "fusion.scratch_dir (or $OSCD_SCRATCH) to a disk with room (about that much per "
                                "frame of the round)") from exc
-        view._file, view._layout, view._file_bytes = str(path), layout, off
+        return str(path), layout, off
+
+    def _submit(self, view: "ChangeView") -> Future:
+        """Start writing `view` in the spill thread (its arrays stay in RAM until `drain`)."""
+        folder = self._ensure_folder()
+        if len(self._writing) >= _MAX_WRITING:
+            self.drain()
+        if self._writer is None:
+            self._writer = ThreadPoolExecutor(1, thread_name_prefix="oscd-spill")
+        arrays = [(a, getattr(view, a)) for a in ARRAYS]
+        fut = self._writer.submit(self._write_file, folder, view._key, view.name, view._nbytes, arrays,
+                                  self.drop_written_pages)
+        # the view weakly (it holds this cache); the write holds its arrays
+        self._writing[view._key] = (fut, weakref.ref(view), self._generation)
         self.stats["spilled"] += 1
-        self.stats["bytes_written"] += off
+        return fut
+
+    def drain(self, before: int | None = None) -> None:
+        """Finish the writes in flight (those of frames before frame number `before`, when
+        given): each view's file is recorded, and a view that is not hot again by now leaves
+        RAM. A failed write raises its ScratchError here (the view keeps its arrays)."""
+        for key in list(self._writing):
+            fut, ref, gen = self._writing[key]
+            if before is not None and gen >= before:
+                continue
+            path, layout, off = fut.result()
+            del self._writing[key]
+            view = ref()
+            if view is None:
+                continue
+            view._file, view._layout, view._file_bytes = path, layout, off
+            self.stats["bytes_written"] += off
+            if key not in self._hot:
+                self._drop(view)
+
+    def write_now(self, view: "ChangeView") -> None:
+        """Write `view` now (pickling a view): after any write of it in flight."""
+        if view._key not in self._writing:
+            self._submit(view)
+        self.drain()
 
     def _evict(self, view: "ChangeView") -> None:
-        if view._file is None:
-            self._write(view)
+        """`view` leaves the LRU: its arrays go at once when it is on disk, else after the
+        spill thread wrote it. The write overlaps the frame's fusion; the writes of earlier
+        frames are finished first, so at most one frame's evictions are in RAM beyond the
+        capacity (and which views are in RAM does not depend on the writer's timing)."""
+        if view._file is not None:
+            self._drop(view)
+        elif view._key not in self._writing:
+            self.drain(before=self._generation)
+            self._submit(view)
+
+    def _drop(self, view: "ChangeView") -> None:
         on_heap = not view._mapped
         for name in ARRAYS:
             view.__dict__.pop(name, None)
@@ -190,10 +261,12 @@ class ViewCache:
                 self._heap_freed = 0
 
     def flush(self) -> None:
-        """Write every hot view not yet on disk (before pickling a spilled round)."""
+        """Write every hot view not yet on disk and finish the writes in flight (before
+        pickling a spilled round)."""
         for v in self._live():
-            if v._file is None:
-                self._write(v)
+            if v._file is None and v._key not in self._writing:
+                self._submit(v)
+        self.drain()
 
     @staticmethod
     def _read(path: str, nbytes: int) -> np.ndarray:
@@ -214,6 +287,7 @@ class ViewCache:
 
     def load(self, view: "ChangeView") -> None:
         """Read a spilled view's arrays back into RAM (from a prefetch when one is pending)."""
+        self.drain()
         with self._lock:
             fut = self._pending.pop(view._key, None)
         buf = fut.result() if fut is not None else self._read(view._file, view._file_bytes)
