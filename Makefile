@@ -27,9 +27,9 @@ browser:
 	  && apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } \
 	  || echo "chromium is not installed: the report's browser test will be skipped"
 
-# extra pytest options, e.g. PYTEST_ARGS="-n 2 --dist loadgroup" for two pytest-xdist workers (a
-# module's tests stay on one worker, the campaign modules all on the same one: tests/conftest.py)
-PYTEST_ARGS ?=
+# pytest options: two pytest-xdist workers where there are 2+ cores (a module's tests stay on one
+# worker, the campaign modules all on the same one: tests/conftest.py); PYTEST_ARGS= for one process
+PYTEST_ARGS ?= $(if $(filter 1,$(shell nproc 2>/dev/null || echo 1)),,-n 2 --dist loadgroup)
 
 test: setup browser
 	$(BIN)/python -m pytest -q $(PYTEST_ARGS)
