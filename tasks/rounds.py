@@ -16,7 +16,7 @@ import numpy as np
 
 from oscd_core.camera import Camera, Frame
 from oscd_core.change import OnlineDetector, frames_from_folder
-from oscd_core.change.fusion import optimise
+from oscd_core.change.online import refine
 from oscd_core.errors import InputError, StoreError
 from oscd_core.io import load_gt_masks
 from oscd_core.metrics import evaluate_masks
@@ -141,12 +141,8 @@ def detect_round(site, round: int, snapshot: str, source: FrameSource, config: R
 
 def refine_round(site, snapshot: str, outcome: OnlineOutcome, config: RoundConfig) -> dict[str, np.ndarray]:
     """Post-refinement: continue the fusion on all frames, refined masks by frame name."""
-    steps = config.refine_steps
-    if steps is None:
-        steps = change_config(config.change).fusion.refinement_steps(len(outcome.state.views))
-    state = outcome.state.fork()   # the online stage's (cached, persisted) result is not changed
-    optimise(state, steps, progress="refining change masks")
-    masks = state.masks()
+    # the online stage's (cached, persisted) state is not changed; None: the fusion's budget
+    masks = refine(outcome.state.fork(), config.refine_steps)
     h, w = site.view().round_info(outcome.round).image_size
     return {str(k): _fit_mask(v, (h, w)) for k, v in masks.items()}
 

@@ -18,7 +18,7 @@ import torch
 
 from oscd_core.camera import Camera, Frame
 from oscd_core.change import (ChangeConfig, ChangeState, CueConfig, FusionConfig, OnlineDetector, UnreadableFrame,
-                              compute_cues, detect_online, frames_from_folder)
+                              compute_cues, detect_online, frames_from_folder, refine)
 from oscd_core.change import fusion
 from oscd_core.change.cues import feature_cue, pixel_cue
 from oscd_core.change.representation import value_floor
@@ -1134,6 +1134,27 @@ def test_split_gaussians_of_a_spilled_round_give_the_masks_in_ram(wall_state, tm
     assert spill.state.cache.stats["loads"] > 0
     assert all(np.array_equal(online_ram[n], online_spill[n]) for n in online_ram)
     assert torch.equal(ram.state.d, spill.state.d)
+
+
+def test_refined_masks_keep_each_frames_online_mask(wall_state, tmp_path):
+    """`refine_keeps_online`: refinement runs the same steps, and its masks are the refined
+    state's united with each frame's online mask (it adds, it does not unflag); off (the
+    paper), the refined state's masks alone. Kept through a fork and a pickle (the campaign's
+    refine stage refines a fork of the persisted online state)."""
+    g, cams, _ = wall_state
+    frames, poses = _long_round(g, cams, 6)
+    keep, online = _run(g, frames, poses, 0, tmp_path, refine_keeps_online=True)
+    plain, online_plain = _run(g, frames, poses, 0, tmp_path, refine_keeps_online=False)
+    assert all(np.array_equal(online[n], online_plain[n]) for n in online)
+    st = pickle.loads(pickle.dumps(keep.state)).fork()
+    r_keep, r_plain = refine(st, 300, progress=None), plain.refine(300)
+    assert torch.equal(st.d, plain.state.d)
+    state_masks = st.masks()
+    for n in online:
+        assert np.array_equal(r_keep[n], state_masks[n] | online[n]), n
+        assert np.array_equal(r_plain[n], state_masks[n]), n
+    assert sum(int((online[n] & ~r_plain[n]).sum()) for n in online) > 0    # refinement unflagged pixels
+    assert sum(int((r_plain[n] & ~online[n]).sum()) for n in online) > 0    # and flagged new ones
 
 
 def test_long_round_draws_from_a_reservoir_that_stays_in_ram(wall_state, tmp_path, monkeypatch):

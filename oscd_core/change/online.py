@@ -257,6 +257,7 @@ class OnlineDetector:
         fuse_frame(self.state, self.config.fusion.n_iter if n_iter is None else n_iter)
         t1 = time.perf_counter()
         mask = self.state.mask(len(self.state.views) - 1)
+        self.state.keep_online(len(self.state.views) - 1, mask)
         t2 = time.perf_counter()
         p.timings_ms.update(fusion=(t1 - t0) * 1e3, mask=(t2 - t1) * 1e3)
         if self.keep_views:
@@ -308,9 +309,17 @@ class OnlineDetector:
         """Post-refinement: a fixed number of extra steps uniformly over all frames
         (default `fusion.refinement_steps`: a budget per view), then the refined mask of every
         localised frame."""
-        n = self.config.fusion.refinement_steps(len(self.state.views)) if extra_steps is None else int(extra_steps)
-        optimise(self.state, n, progress="refining change masks")
-        return self.state.masks()
+        return refine(self.state, extra_steps)
+
+
+def refine(state: ChangeState, steps: int | None = None, progress: str | None = "refining change masks"
+           ) -> dict[str, np.ndarray]:
+    """Post-refinement of a round's state (in place): `steps` more fusion steps over all its
+    views (default `fusion.refinement_steps`), then its refined masks by frame name
+    (`ChangeState.refined_masks`)."""
+    n = state.config.refinement_steps(len(state.views)) if steps is None else int(steps)
+    optimise(state, n, progress=progress)
+    return state.refined_masks()
 
 
 def detect_online(reference, pose_index, frames: Iterable[Frame], config: ChangeConfig | str | None = None,
@@ -366,6 +375,7 @@ def replay_online(geometry: Gaussians, views: list[ChangeView], config: ChangeCo
         st.add_view(v)
         fuse_frame(st, n_iter)
         masks[v.name] = st.mask(len(st.views) - 1, rule)
+        st.keep_online(len(st.views) - 1, masks[v.name])
     return masks, time.perf_counter() - t0, st
 
 

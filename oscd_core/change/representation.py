@@ -243,6 +243,7 @@ class ChangeState:
     splits: Splits | None = None      # online densification's log (`densify`); d has one value per slot
     support: torch.Tensor | None = None   # per Gaussian: views that see it (`view_support`, `support_views`)
     support_upto: int = 0                 # ... counted over views[:support_upto]
+    online: dict[int, np.ndarray] = field(default_factory=dict)   # view -> its online mask, bit-packed
 
     @classmethod
     def create(cls, gaussians: Gaussians, config: FusionConfig | None = None) -> "ChangeState":
@@ -380,6 +381,24 @@ class ChangeState:
     def masks(self, rule: str | None = None) -> dict[str, np.ndarray]:
         return {v.name: self.mask(i, rule) for i, v in enumerate(self.views)}
 
+    def keep_online(self, i: int, mask: np.ndarray) -> None:
+        """Remember view i's online mask (bit-packed, H·W/8 bytes) when refined masks keep it
+        (`refine_keeps_online`)."""
+        if self.config.refine_keeps_online:
+            self.__dict__.setdefault("online", {})[i] = np.packbits(mask.reshape(-1))
+
+    def refined_masks(self) -> dict[str, np.ndarray]:
+        """The masks after refinement: the state's, united with each view's online mask where
+        one was kept (`refine_keeps_online`)."""
+        masks = self.masks()
+        if not self.config.refine_keeps_online:
+            return masks
+        for i, packed in self.__dict__.get("online", {}).items():
+            v = self.views[i]
+            m = masks[v.name]
+            masks[v.name] = m | np.unpackbits(packed, count=m.size).astype(bool).reshape(m.shape)
+        return masks
+
     def fork(self) -> "ChangeState":
         """An independent copy of the optimisation state that shares the (read-only) views."""
         import copy
@@ -387,7 +406,8 @@ class ChangeState:
         return ChangeState(self.geometry, self.config.model_copy(), self.d.clone(), self.exp_avg.clone(),
                            self.exp_avg_sq.clone(), self.step, list(self.views), copy.deepcopy(self.rng), self.cache,
                            list(self.reservoir), None if self.splits is None else self.splits.copy(),
-                           None if self.support is None else self.support.clone(), self.support_upto)
+                           None if self.support is None else self.support.clone(), self.support_upto,
+                           dict(self.__dict__.get("online", {})))
 
     def reset(self) -> None:
         """Forget the optimisation (d and Adam moments to zero, splits undone); keep the views."""

@@ -26,7 +26,7 @@ import torch
 from ..change import OnlineDetector, SceneLayout, baselines, detect_online, frames_from_folder, inference_camera
 from ..change.config import ChangeConfig
 from ..change.fusion import fusion_step, optimise
-from ..change.online import MODULES, FrameResult, replay_online
+from ..change.online import MODULES, FrameResult, refine, replay_online
 from ..change.pipeline import intra_op_threads
 from ..change.representation import ChangeState
 from ..errors import InputError
@@ -362,8 +362,7 @@ def paper_on_same_views(det: OnlineDetector, views: list, gt: Mapping[str, np.nd
         pv.cue = compute_cues(det.images[v.name], det.renders[v.name], paper.cues, feats).combined.reshape(-1).float()
         pviews.append(pv)
     online, _, st = replay_online(det.gaussians, pviews, paper)
-    optimise(st, paper.fusion.refinement_steps(len(pviews)), progress="refining (paper preset)")
-    refined = st.masks()
+    refined = refine(st, progress="refining (paper preset)")
     return {"online": scores(online, gt), "refined": scores(refined, gt),
             "flagged_fraction": {"online": flagged_fraction(online, names, shape),
                                  "refined": flagged_fraction(refined, names, shape)}}
