@@ -8,7 +8,8 @@ the others, once each, to a per-round scratch folder (one raw file per view, wri
 atomically, immutable), from which a view is read back in one read the next time a step
 draws it. A spill thread writes them while the next frame is fused (the previous frame's
 writes are finished at the next eviction, so which views are in RAM never depends on its
-timing) and drops the written pages from the page cache. A view's metadata (name, camera, sizes, its file) always stays in RAM, so
+timing) and drops the written pages from the page cache. A view's metadata (name, camera,
+sizes, its file) always stays in RAM, so
 `ChangeState.views` stays a plain list and every reader of `view.cue` / `view.col` … is
 unchanged: `ChangeView.__getattr__` reloads the arrays of a spilled view on first use.
 The arrays come back bit-identical, so the masks are the same as with everything in RAM.
@@ -97,8 +98,6 @@ class ViewCache:
         self._writing: dict[int, tuple[Future, weakref.ref, int]] = {}
         self._generation = 0          # frames begun (`begin_frame`): the writes of one frame share one
         self._writer: ThreadPoolExecutor | None = None
-        #: written files leave the page cache (fdatasync + POSIX_FADV_DONTNEED)
-        self.drop_written_pages = True
         self._lock = threading.Lock()
         self._heap_freed = 0          # heap-backed views evicted since the last release_free_memory
         self._finalizer: weakref.finalize | None = None
@@ -160,12 +159,12 @@ class ViewCache:
         return self.folder
 
     @staticmethod
-    def _write_file(folder: Path, key: int, name: str, nbytes: int, arrays: list,
-                    drop_pages: bool) -> tuple[str, list, int]:
-        """Write one view's arrays to `folder` atomically (in the spill thread). With
-        `drop_pages` its pages leave the page cache once on disk, so a long round's tens of GB
-        of spilled views do not crowd the machine's memory; on this project's 2-core machine
-        such a write also took 10 ms of CPU per 24 MB view against 34 ms through the cache."""
+    def _write_file(folder: Path, key: int, name: str, nbytes: int, arrays: list) -> tuple[str, list, int]:
+        """Write one view's arrays to `folder` atomically (in the spill thread). Its pages
+        leave the page cache once on disk (fdatasync + POSIX_FADV_DONTNEED), so a long round's
+        tens of GB of spilled views do not crowd the machine's memory; on this project's 2-core
+        machine such a write also took 10 ms of CPU per 24 MB view against 34 ms through the
+        cache."""
         path = folder / f"{key:07d}.bin"
         tmp = folder / f".{key:07d}.tmp"
         layout, off = [], 0
@@ -180,10 +179,9 @@ class ViewCache:
                     layout.append((a_name, a.dtype.str, int(a.size), off))
                     off += a.nbytes + pad
                 f.flush()
-                if drop_pages:
-                    os.fdatasync(f.fileno())
-                    if hasattr(os, "posix_fadvise"):
-                        os.posix_fadvise(f.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
+                os.fdatasync(f.fileno())
+                if hasattr(os, "posix_fadvise"):
+                    os.posix_fadvise(f.fileno(), 0, 0, os.POSIX_FADV_DONTNEED)
             os.replace(tmp, path)
         except OSError as exc:
             try:
@@ -204,8 +202,7 @@ class ViewCache:
         if self._writer is None:
             self._writer = ThreadPoolExecutor(1, thread_name_prefix="oscd-spill")
         arrays = [(a, getattr(view, a)) for a in ARRAYS]
-        fut = self._writer.submit(self._write_file, folder, view._key, view.name, view._nbytes, arrays,
-                                  self.drop_written_pages)
+        fut = self._writer.submit(self._write_file, folder, view._key, view.name, view._nbytes, arrays)
         # the view weakly (it holds this cache); the write holds its arrays
         self._writing[view._key] = (fut, weakref.ref(view), self._generation)
         self.stats["spilled"] += 1
