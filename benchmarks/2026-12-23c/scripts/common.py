@@ -61,3 +61,13 @@ def run(s, k, step, seed=1):
     for i in rng.integers(0, len(s.views), size=k * len(s.views)):
         step(s, int(i))
     return s
+
+
+def online_round(su: dict):
+    """One sequential online round of a `scene_setup` on its GT poses: (detector, online masks by frame)."""
+    from oscd_core.change.online import detect_online
+
+    det = OnlineDetector(su["ref"], su["index"], su["cfg"])
+    online = {r.name: r.mask for r in detect_online(su["ref"], su["index"], su["frames"], su["cfg"], detector=det,
+                                                    poses=su["poses"], progress=False, sequential=True)}
+    return det, online

@@ -21,10 +21,10 @@ lp = long_site(scene, n, cache)
 lay = SceneLayout.from_dir(lp, use_gt_poses=True)
 intr = inference_camera(lay, ref.cameras)
 wr = []
-orig = spill.ViewCache._write
-def timed(self, v):
-    t = time.perf_counter(); orig(self, v); wr.append((len(rows), time.perf_counter() - t))
-spill.ViewCache._write = timed
+orig = spill.ViewCache._write_file      # the writer (the spill thread since a538c3a; before, the fusion's thread)
+def timed(*a):
+    t = time.perf_counter(); out = orig(*a); wr.append((len(rows), time.perf_counter() - t)); return out
+spill.ViewCache._write_file = staticmethod(timed)
 det = OnlineDetector(ref, index, cfg)
 cam0 = next(iter(ref.cameras.values()))
 det.warm_up(cam0.resized(intr.width, intr.height) if not isinstance(intr, dict) else cam0)

@@ -2,29 +2,21 @@
 rules: refined components that touch the online mask only; additions only above a cue level."""
 import json, os, sys
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../2026-12-23c/scripts"))
-from common import scene_setup
+from common import online_round, scene_setup
 from pathlib import Path
 import numpy as np, cv2
 from oscd_core.change.fusion import optimise
-from oscd_core.change.online import OnlineDetector, detect_online
+from oscd_core.eval.detect import scores
 
 out = Path(sys.argv[1]); rows = {}
 bins = [0.0, 0.333, 0.4, 0.45, 0.5, 0.55, 0.6, 0.667, 2.0]
-def f1_mean(masks, gt):
-    f = []
-    for k, m in masks.items():
-        g = gt[k]; tp, fp, fn = (m & g).sum(), (m & ~g).sum(), (~m & g).sum()
-        f.append(2 * tp / max(1, 2 * tp + fp + fn))
-    return float(np.mean(f))
 def touching(ref, on):
     n, lab = cv2.connectedComponents(ref.astype(np.uint8), connectivity=8)
     keep = np.zeros(n, bool); keep[np.unique(lab[on & ref])] = True; keep[0] = False
     return keep[lab]
 for scene in map(Path, sys.argv[2:]):
     su = scene_setup(scene)
-    det = OnlineDetector(su["ref"], su["index"], su["cfg"])
-    on = {r.name: r.mask for r in detect_online(su["ref"], su["index"], su["frames"], su["cfg"], detector=det,
-                                                poses=su["poses"], progress=False, sequential=True)}
+    det, on = online_round(su)
     optimise(det.state, det.state.config.refinement_steps(len(det.state.views)))   # the refined state alone
     ref = det.state.masks()
     gt = su["gt"]
@@ -41,7 +33,7 @@ for scene in map(Path, sys.argv[2:]):
         rules[f"add_above_{t}"] = {k: (ref[k] & (on[k] | (cue[k] > t))) for k in on}
         rules[f"or_add_above_{t}"] = {k: on[k] | (ref[k] & (cue[k] > t)) for k in on}
     row = {"added_fp_tp_by_cue": add.tolist(), "removed_fp_tp_by_cue": rem.tolist(), "bins": bins,
-           "f1": {k: f1_mean(v, gt) for k, v in rules.items()}}
+           "f1": {k: scores(v, gt)["f1"] for k, v in rules.items()}}
     rows[scene.name] = row
     print(scene.name, "added [fp,tp] by C/2 bin", add.tolist(), "removed", rem.tolist(), flush=True)
     print("  ", " ".join(f"{k} {v:.4f}" for k, v in row["f1"].items()), flush=True)

@@ -2,11 +2,11 @@
 (refined ∧ dilate(online), online ∨ refined, online ∧ refined, refined ∧ online-support)."""
 import json, os, sys
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../2026-12-23c/scripts"))
-from common import scene_setup
+from common import online_round, scene_setup
 from pathlib import Path
 import numpy as np, cv2
 from oscd_core.change.fusion import optimise
-from oscd_core.change.online import OnlineDetector, detect_online
+from oscd_core.eval.detect import scores
 
 out = Path(sys.argv[1]); rows = {}
 def counts(masks, gt):
@@ -14,17 +14,9 @@ def counts(masks, gt):
     for k, m in masks.items():
         g = gt[k]; tp += int((m & g).sum()); fp += int((m & ~g).sum()); fn += int((~m & g).sum())
     return {"tp": tp, "fp": fp, "fn": fn, "f1": 2 * tp / max(1, 2 * tp + fp + fn)}
-def f1_mean(masks, gt):
-    f = []
-    for k, m in masks.items():
-        g = gt[k]; tp, fp, fn = (m & g).sum(), (m & ~g).sum(), (~m & g).sum()
-        f.append(2 * tp / max(1, 2 * tp + fp + fn))
-    return float(np.mean(f))
 for scene in map(Path, sys.argv[2:]):
     su = scene_setup(scene)
-    det = OnlineDetector(su["ref"], su["index"], su["cfg"])
-    on = {r.name: r.mask for r in detect_online(su["ref"], su["index"], su["frames"], su["cfg"], detector=det,
-                                                poses=su["poses"], progress=False, sequential=True)}
+    det, on = online_round(su)
     b0 = det.state.masks()
     optimise(det.state, det.state.config.refinement_steps(len(det.state.views)))   # the refined state alone
     ref = det.state.masks()
@@ -36,7 +28,7 @@ for scene in map(Path, sys.argv[2:]):
               "and": {k: on[k] & ref[k] for k in on}, "or": {k: on[k] | ref[k] for k in on}}
     for r in (3, 8, 16):
         combos[f"refined_in_dil{r}_online"] = {k: ref[k] & dil(on[k], r) for k in on}
-    row = {k: {**counts(v, gt), "f1_mean": f1_mean(v, gt)} for k, v in combos.items()}
+    row = {k: {**counts(v, gt), "f1_mean": scores(v, gt)["f1"]} for k, v in combos.items()}
     rows[scene.name] = row
     print(scene.name, " ".join(f"{k} {v['f1_mean']:.4f}(fp {v['fp']} fn {v['fn']})" for k, v in row.items()), flush=True)
     out.write_text(json.dumps(rows, indent=1))

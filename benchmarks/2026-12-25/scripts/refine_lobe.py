@@ -3,25 +3,16 @@ the default refinement; refinement with the lobe frozen (only the constant term 
 refinement's masks read with the constant term alone; and online ∪ refined."""
 import json, os, sys
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../2026-12-23c/scripts"))
-from common import scene_setup
+from common import online_round, scene_setup
 from pathlib import Path
-import numpy as np, torch
 from oscd_core.change.fusion import optimise
-from oscd_core.change.online import OnlineDetector, detect_online
+from oscd_core.eval.detect import scores
 
 out = Path(sys.argv[1]); rows = json.loads(out.read_text()) if out.exists() else {}
-def f1_mean(masks, gt):
-    f = []
-    for k, m in masks.items():
-        g = gt[k]; tp, fp, fn = (m & g).sum(), (m & ~g).sum(), (~m & g).sum()
-        f.append(2 * tp / max(1, 2 * tp + fp + fn))
-    return float(np.mean(f))
 for scene in map(Path, sys.argv[2:]):
     if scene.name in rows: continue
     su = scene_setup(scene)
-    det = OnlineDetector(su["ref"], su["index"], su["cfg"])
-    on = {r.name: r.mask for r in detect_online(su["ref"], su["index"], su["frames"], su["cfg"], detector=det,
-                                                poses=su["poses"], progress=False, sequential=True)}
+    det, on = online_round(su)
     gt = su["gt"]; st0 = det.state
     n = st0.config.refinement_steps(len(st0.views))
     a = st0.fork(); optimise(a, n); ref = a.masks()
@@ -31,9 +22,9 @@ for scene in map(Path, sys.argv[2:]):
         b.d[:, 1:] = lobe; b.exp_avg[:, 1:] = m1; b.exp_avg_sq[:, 1:] = m2
     frozen = b.masks()
     c = a.fork(); c.d[:, 1:] = 0; const = c.masks()
-    row = {"online": f1_mean(on, gt), "refined": f1_mean(ref, gt), "frozen_lobe": f1_mean(frozen, gt),
-           "refined_constant_only": f1_mean(const, gt), "union": f1_mean({k: on[k] | ref[k] for k in on}, gt),
-           "union_frozen": f1_mean({k: on[k] | frozen[k] for k in on}, gt), "steps": n}
+    row = {"online": scores(on, gt)["f1"], "refined": scores(ref, gt)["f1"], "frozen_lobe": scores(frozen, gt)["f1"],
+           "refined_constant_only": scores(const, gt)["f1"], "union": scores({k: on[k] | ref[k] for k in on}, gt)["f1"],
+           "union_frozen": scores({k: on[k] | frozen[k] for k in on}, gt)["f1"], "steps": n}
     rows[scene.name] = row
     print(scene.name, " ".join(f"{k} {v:.4f}" for k, v in row.items()), flush=True)
     out.write_text(json.dumps(rows, indent=1))
