@@ -633,6 +633,43 @@ def test_feature_cue_compares_the_frame_relit_so_a_shadow_is_not_new_texture():
     assert float((gain[0] - gain[1])[ok].abs().max()) < 1e-4 and float((gain[0] - gain[2])[ok].abs().max()) < 1e-4
 
 
+def test_colour_cue_lifts_a_repaint_that_keeps_the_brightness_but_not_a_shadow():
+    """A repaint by per-channel gains of mean 1 keeps the luminance, so the dense features (of the
+    relit frame) do not see it and C = C_pix + C_feat stays near 1, the masks' C/2 = 0.5. The colour
+    cue C_col joins C_feat as max(C_feat, C_col) and lifts it; a grey shadow keeps the chromaticity."""
+    from oscd_core.change.cues import get_dense_features
+    from oscd_core.synthetic.textures import make_texture
+
+    rng = np.random.default_rng(0)
+    H, W = 240, 320
+    cfg = ChangeConfig.preset("cpu").cues
+    assert cfg.colour_floor > 0 and ChangeConfig.preset("paper").cues.colour_floor == 0
+    ext = get_dense_features(cfg)
+    shadow = np.zeros((H, W), np.float32)
+    shadow[40:200, 20:140] = 1
+    shadow = cv2.GaussianBlur(shadow, (0, 0), 3)
+    paint = np.zeros((H, W), bool)
+    paint[80:160, 190:290] = True
+    inner = np.zeros((H, W), bool)
+    inner[90:150, 200:280] = True
+    gains = np.array([0.78, 1.44, 0.59], np.float32)
+    gains /= gains.mean()
+    for kind in ("stones", "wood"):
+        render = np.ascontiguousarray(make_texture(kind, 320, rng)[:H, :W], dtype=np.float32)
+        frame = render * (1 - 0.5 * shadow)[..., None]
+        frame[paint] = np.clip(frame[paint] * gains, 0, 1)
+        c = compute_cues(frame, render, cfg, ext)
+        off = compute_cues(frame, render, cfg.model_copy(update={"colour_floor": 0.0}), ext)
+        mean = lambda m, r: float(m.numpy()[r].mean())
+        assert mean(c.feature, inner) < 0.2, kind                      # the features miss the repaint
+        assert mean(c.colour, inner) > 0.5 and mean(c.combined, inner) > 1.4, kind
+        assert mean(off.combined, inner) < 1.1, kind                   # without C_col: C/2 at about 0.5
+        assert mean(c.colour, shadow > 0.5) < 0.2 and mean(c.combined, shadow > 0.5) < 0.5, kind
+        assert off.colour is None and torch.equal(off.combined, off.pixel + off.feature)
+        assert torch.equal(c.pixel, off.pixel) and torch.equal(c.feature, off.feature)
+        assert torch.equal(c.combined, c.pixel + torch.maximum(c.feature, c.colour))
+
+
 @pytest.mark.parametrize("shape, window, sigma", [((1, 15, 240, 320), 11, 1.5), ((1, 2, 60, 80), 49, 8.0),
                                                    ((1, 1, 4, 13), 11, 1.5), ((1, 3, 31, 17), 7, 0.8)])
 def test_cue_blur_matches_kornia(shape, window, sigma):

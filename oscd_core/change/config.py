@@ -19,7 +19,7 @@ from ..pose import PoseConfig
 
 
 class CueConfig(BaseModel):
-    """Change cues C = C_pix + C_feat (METHOD.md §3)."""
+    """Change cues C = C_pix + max(C_feat, C_col) (METHOD.md §3; the paper: C_pix + C_feat)."""
 
     pixel_cue: Literal["texture", "invariant", "structure", "l1_dssim"] = Field(
         "texture", description="C_pix: 'l1_dssim' = the paper's 0.8·L1 + 0.2·(1 − SSIM); 'structure' = 1 − the "
@@ -58,8 +58,16 @@ class CueConfig(BaseModel):
                                          "fusion spread them. In px, not a share of the frame: a σ near "
                                          "XFeat's cells relights changes away too (4 px cost the 160-px test "
                                          "site 0.11 online F1; README, issue 13, session 17). 0 = off (the paper)")
+    colour_floor: float = Field(0.5, ge=0.0, description="the colour cue C_col: the windowed chromaticity "
+                                "difference (the chroma term of C_pix) min–max normalised like C_pix, over a range "
+                                "of at least this, in raw Σ_c|Δ chromaticity| units. C = C_pix + feature_weight·"
+                                "max(C_feat, C_col): the dense features see the relit frame's luminance, so a repaint "
+                                "that keeps the brightness had only C_pix and stayed below the masks' threshold "
+                                "(real lund_s1: recall 0.47–0.66 of its repaint). A shadow or exposure change keeps "
+                                "the chromaticity. 0.5 chosen on the dev and real suites and a distractor-only round "
+                                "(README, issue 13, session 26); 0 = off (the paper)")
     feature: str = Field("xfeat", description="dense feature plug-in: 'xfeat', 'sam2' or 'none'")
-    feature_weight: float = Field(1.0, description="C = C_pix + feature_weight * C_feat (paper: 1)")
+    feature_weight: float = Field(1.0, description="C = C_pix + feature_weight * max(C_feat, C_col) (paper: 1)")
     feature_max_side: int = Field(640, description="images are fed to the feature extractor at most this large")
     feature_upsample: float = Field(2.0, description="xfeat: frame and render are enlarged by this factor before "
                                     "the extractor (XFeat's map is 1/8 of its input: 2 gives a 1/4-resolution cue)")
@@ -322,9 +330,10 @@ class ChangeConfig(BaseModel):
 
 
 #: the paper's cues (METHOD.md §3): C_pix = 0.8·L1 + 0.2·(1 − SSIM), XFeat at the frame's
-#: own resolution, plain min–max normalisation of both cues, no floors, the frame's features as captured
+#: own resolution, plain min–max normalisation of both cues, no floors, the frame's features as captured,
+#: no colour cue
 PAPER_CUES = {"pixel_cue": "l1_dssim", "feature_upsample": 1.0, "pixel_quantile": 1.0, "pixel_floor": 0.0,
-              "feature_floor": 0.0, "feature_relight_sigma": 0.0}
+              "feature_floor": 0.0, "feature_relight_sigma": 0.0, "colour_floor": 0.0}
 #: the paper's masks and refinement: m > 0.5, a fixed 3000 steps after the round, uniform draws
 PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "offline_steps": 3000, "reservoir_views": 0,
                 "refine_block_views": 0}

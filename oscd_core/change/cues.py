@@ -15,8 +15,11 @@ Feature cue C_feat = Σ_d |f_inf − f_ren| on a dense feature grid, bilinearly
 upsampled, f_inf of the frame relit to the render's local brightness (`relit`;
 `feature_relight_sigma` 0 = the frame as captured: dense features are not invariant to
 a shadow's gain), min–max normalised on its own (the official code re-normalises C_feat with
-C_pix's range, an apparent bug) over a range of at least `feature_floor`; C = C_pix + C_feat. Dense features come from
-plug-ins chosen by name: `xfeat` (default), `sam2`, `none`.
+C_pix's range, an apparent bug) over a range of at least `feature_floor`. Colour cue C_col (this
+project; `colour_floor` 0 = off, the paper): the windowed chromaticity difference, normalised like
+C_pix over a range of at least `colour_floor`. C = C_pix + max(C_feat, C_col): the dense features
+see luminance, so a repaint that keeps the brightness would otherwise have C_pix alone. Dense
+features come from plug-ins chosen by name: `xfeat` (default), `sam2`, `none`.
 """
 
 from __future__ import annotations
@@ -137,17 +140,20 @@ def texture_residual(a: torch.Tensor, b: torch.Tensor, window: int = 11, sigma: 
     return _blur(r, window, sigma)[0, 0]
 
 
-def _pixel_cue(a: torch.Tensor, b: torch.Tensor, cfg: CueConfig, want_ssim: bool = True
-               ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """(C_pix before normalisation, SSIM map or None) of two 1×3×H×W images."""
+def _pixel_cue(a: torch.Tensor, b: torch.Tensor, cfg: CueConfig, want_ssim: bool = True,
+               chroma: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(C_pix before normalisation, SSIM map or None) of two 1×3×H×W images. `chroma`: their
+    chromaticity difference when already computed (the colour cue uses it too)."""
     s = ssim_map(a, b, cfg.ssim_window) if want_ssim or cfg.pixel_cue == "l1_dssim" else None
+    if cfg.pixel_cue in ("texture", "invariant") and chroma is None:
+        chroma = chromaticity_difference(a, b, cfg.ssim_window, cfg.ssim_sigma)
     if cfg.pixel_cue == "texture":
         c = texture_residual(a, b, cfg.ssim_window, cfg.ssim_sigma, cfg.texture_sigma, cfg.texture_eps)
-        return c + cfg.chroma_weight * chromaticity_difference(a, b, cfg.ssim_window, cfg.ssim_sigma), s
+        return c + cfg.chroma_weight * chroma, s
     if cfg.pixel_cue in ("structure", "invariant"):
         c = (1.0 - structure_map(a, b, cfg.ssim_window, cfg.ssim_sigma)).clamp_min(0)
         if cfg.pixel_cue == "invariant":
-            c = c + cfg.chroma_weight * chromaticity_difference(a, b, cfg.ssim_window, cfg.ssim_sigma)
+            c = c + cfg.chroma_weight * chroma
         return c, s
     l1 = (a - b).abs().mean(1)[0]
     return cfg.l1_weight * l1 + cfg.dssim_weight * (1.0 - s), s
@@ -315,15 +321,18 @@ def feature_cue(f_inf: torch.Tensor, f_ren: torch.Tensor, height: int, width: in
 
 @dataclass
 class ChangeCues:
-    """The cue maps of one frame (H×W float32): C_pix, C_feat and C = C_pix + w·C_feat."""
+    """The cue maps of one frame (H×W float32): C_pix, C_feat, C = C_pix + w·max(C_feat, C_col)
+    and C_col (None when `colour_floor` is 0: C = C_pix + w·C_feat)."""
 
     pixel: torch.Tensor
     feature: torch.Tensor
     combined: torch.Tensor
     ssim: torch.Tensor | None = None   # raw SSIM map (the MV3DCD baseline thresholds it)
+    colour: torch.Tensor | None = None
 
     def numpy(self) -> dict[str, np.ndarray]:
-        return {k: getattr(self, k).numpy() for k in ("pixel", "feature", "combined")}
+        return {k: getattr(self, k).numpy() for k in ("pixel", "feature", "combined", "colour")
+                if getattr(self, k) is not None}
 
 
 def compute_cues(inference, rendered, config: CueConfig | None = None,
@@ -338,8 +347,10 @@ def compute_cues(inference, rendered, config: CueConfig | None = None,
     if a.shape != b.shape:
         raise InputError(f"cues: image {tuple(a.shape[2:])} and render {tuple(b.shape[2:])} differ in size")
     H, W = a.shape[2:]
-    c, s = _pixel_cue(a, b, cfg, want_ssim=keep_ssim)
+    chroma = chromaticity_difference(a, b, cfg.ssim_window, cfg.ssim_sigma) if cfg.colour_floor > 0 else None
+    c, s = _pixel_cue(a, b, cfg, want_ssim=keep_ssim, chroma=chroma)
     cpix = _normalise_pixel(c, cfg)
+    ccol = robust_minmax(chroma, cfg.pixel_quantile, cfg.eps, cfg.colour_floor) if chroma is not None else None
     ext = features if features is not None else get_dense_features(cfg)
     if isinstance(ext, NoFeatures) or cfg.feature_weight == 0:
         cfeat = torch.zeros_like(cpix)
@@ -353,5 +364,5 @@ def compute_cues(inference, rendered, config: CueConfig | None = None,
         fa = ext(ia) if inference_features is None else inference_features.float().cpu()
         fb = ext(ib)
         cfeat = feature_cue(fa, fb, H, W, ext.valid_fraction(W, H), cfg.eps, floor=cfg.feature_range_floor())
-    comb = cpix + cfg.feature_weight * cfeat
-    return ChangeCues(cpix, cfeat, comb, s if keep_ssim else None)
+    comb = cpix + cfg.feature_weight * (cfeat if ccol is None else torch.maximum(cfeat, ccol))
+    return ChangeCues(cpix, cfeat, comb, s if keep_ssim else None, ccol)

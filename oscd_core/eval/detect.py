@@ -396,7 +396,7 @@ def memory_figures(det: OnlineDetector) -> dict:
         n0 = next(iter(det.images))
         c = det.cues[n0]
         kept = det.images[n0].nbytes + det.renders[n0].nbytes + sum(
-            t.numel() * t.element_size() for t in (c.pixel, c.feature, c.combined, c.ssim) if t is not None)
+            t.numel() * t.element_size() for t in (c.pixel, c.feature, c.combined, c.ssim, c.colour) if t is not None)
     return {"peak_rss_bytes": peak_rss_bytes(), "rss_bytes": rss_bytes(), "views": len(views),
             "bytes_per_view": float(np.mean(per_view)), "nnz_per_view": float(np.mean([v.nnz for v in views] or [0])),
             "hot_views": hot, "hot_views_limit": det.config.fusion.hot_views,
