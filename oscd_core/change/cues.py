@@ -338,7 +338,8 @@ class ChangeCues:
 def compute_cues(inference, rendered, config: CueConfig | None = None,
                  features: DenseFeatures | None = None, keep_ssim: bool = False,
                  inference_features: torch.Tensor | None = None) -> ChangeCues:
-    """C_pix, C_feat and C of a frame against the reference rendered at its pose.
+    """C_pix, C_feat, C_col (when `colour_floor` > 0) and C of a frame against the reference
+    rendered at its pose.
     `inference_features`: the frame's dense map when already computed (the localiser's
     XFeat pass gives it), else it is extracted here; with `feature_relight_sigma` the
     features are those of the frame relit to the render's local brightness (`relit`)."""
