@@ -1194,6 +1194,36 @@ def test_refined_masks_keep_each_frames_online_mask(wall_state, tmp_path):
     assert sum(int((r_plain[n] & ~online[n]).sum()) for n in online) > 0    # and flagged new ones
 
 
+def test_refinement_fits_one_value_per_gaussian_unless_refine_lobe(wall_state, tmp_path):
+    """`refine_lobe` False (the cpu/gpu presets): the online round keeps its direction lobe, and
+    refinement continues from the lobe's constant term with one value per Gaussian. Reference: the
+    same steps on a fork whose lobe coefficients (and their Adam moments) are zeroed and held at 0."""
+    g, cams, _ = wall_state
+    frames, poses = _long_round(g, cams, 6)
+    det, _ = _run(g, frames, poses, 0, tmp_path)
+    cfg = det.state.config
+    assert cfg.value_sh_degree == 1 and not cfg.refine_lobe and det.state.d.dim() == 2
+    assert float(det.state.d[:, 1:].abs().max()) > 0                # the online round used its lobe
+    ours, ref = det.state.fork(), det.state.fork()
+    masks = refine(ours, 120, progress=None)
+    assert ours.d.dim() == 1 and ours.config.value_sh_degree == 0 and det.state.d.dim() == 2
+    for t in (ref.d, ref.exp_avg, ref.exp_avg_sq):
+        t[:, 1:] = 0
+    for _ in range(120):
+        fusion.optimise(ref, 1)
+        for t in (ref.d, ref.exp_avg, ref.exp_avg_sq):
+            t[:, 1:] = 0
+    assert torch.allclose(ours.d, ref.d[:, 0], atol=1e-6), float((ours.d - ref.d[:, 0]).abs().max())
+    ref_masks = ref.refined_masks()
+    assert all(np.array_equal(masks[n], ref_masks[n]) for n in masks)
+    for i in range(len(ours.views)):
+        assert torch.allclose(ours.values(i), ref.values(i), atol=1e-6)
+    kept = det.state.fork()
+    kept.config = kept.config.model_copy(update={"refine_lobe": True})
+    refine(kept, 10, progress=None)
+    assert kept.d.dim() == 2
+
+
 def test_long_round_draws_from_a_reservoir_that_stays_in_ram(wall_state, tmp_path, monkeypatch):
     """Beyond `reservoir_views` views, online draws come from a uniform sample of the round
     that stays hot: the online phase reads nothing back from the scratch folder."""

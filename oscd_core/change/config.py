@@ -192,6 +192,12 @@ class FusionConfig(BaseModel):
                                       "unflags are changed: on dev s13 6,536 of 7,948, s11 1,933 of 2,294). "
                                       "The cpu/gpu presets use it: refined F1 +0.003 on the mean of the dev and "
                                       "real suites, 8 of 9 scenes up, s14 −0.001 (GT poses; README, session 25)")
+    refine_lobe: bool = Field(True, description="post-refinement keeps the direction lobe (value_sh_degree 1); "
+                              "False: it fits one value per Gaussian, from the online state's constant term (the "
+                              "lobe serves the online masks, where each Gaussian has been seen from the directions "
+                              "so far). The cpu/gpu presets use False: refined F1 +0.005 on the dev mean and +0.004 "
+                              "on the real mean, 7 of 9 scenes up, s14 −0.002, s15 −0.004 (GT poses; README, "
+                              "session 26)")
     offline_steps: int | None = Field(3000, description="offline mode: joint steps over all frames (None: the "
                                       "online round's and its refinement's budget, (n_iter + "
                                       "refine_steps_per_view) × the views)")
@@ -339,7 +345,7 @@ PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "offline_steps": 300
                 "refine_block_views": 0}
 #: this project's masks and refinement (chosen on the dev and real suites together, README)
 OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "refine_steps": None, "refine_steps_per_view": 25,
-              "refine_keeps_online": True,
+              "refine_keeps_online": True, "refine_lobe": False,
               "offline_steps": None, "min_weight": 3e-3, "render_stop": True, "min_reference_alpha": 0.2,
               "project_values": True, "support_cue": 0.9, "max_value": 1.0, "snap_radius": 0.02, "value_sh_degree": 1}
 

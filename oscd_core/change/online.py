@@ -315,9 +315,12 @@ class OnlineDetector:
 def refine(state: ChangeState, steps: int | None = None, progress: str | None = "refining change masks"
            ) -> dict[str, np.ndarray]:
     """Post-refinement of a round's state (in place): `steps` more fusion steps over all its
-    views (default `fusion.refinement_steps`), then its refined masks by frame name
+    views (default `fusion.refinement_steps`), with one value per Gaussian unless
+    `fusion.refine_lobe` (`ChangeState.drop_lobe`), then its refined masks by frame name
     (`ChangeState.refined_masks`)."""
     n = state.config.refinement_steps(len(state.views)) if steps is None else int(steps)
+    if not state.config.refine_lobe:
+        state.drop_lobe()
     optimise(state, n, progress=progress)
     return state.refined_masks()
 

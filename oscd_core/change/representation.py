@@ -399,6 +399,15 @@ class ChangeState:
             masks[v.name] = m | np.unpackbits(packed, count=m.size).astype(bool).reshape(m.shape)
         return masks
 
+    def drop_lobe(self) -> None:
+        """One value per Gaussian from here on: d, its Adam moments and the config keep the lobe's
+        constant term only (`value_sh_degree` 0). The values at every view become the lobe's
+        constant term, c = offset + scale·d₀ clipped to [0, max_value]."""
+        if self.d.dim() == 1:      # already one value (splits never have a lobe: FusionConfig)
+            return
+        self.d, self.exp_avg, self.exp_avg_sq = (t[:, 0].clone() for t in (self.d, self.exp_avg, self.exp_avg_sq))
+        self.config = self.config.model_copy(update={"value_sh_degree": 0})
+
     def fork(self) -> "ChangeState":
         """An independent copy of the optimisation state that shares the (read-only) views."""
         import copy
