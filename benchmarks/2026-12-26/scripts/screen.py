@@ -23,21 +23,26 @@ def parse(text):
     return {k: value(v) for k, v in (kv.split("=") for kv in text.split(",") if kv)}
 
 
-out, tag = Path(sys.argv[1]), sys.argv[2]
-rows = json.loads(out.read_text()) if out.exists() else {}
-for scene in map(Path, sys.argv[3:]):
-    key = f"{tag}|{scene.name}"
-    if key in rows:
-        continue
-    su = scene_setup(scene)
-    su["cfg"] = ChangeConfig.preset("cpu", parse(tag))
-    det, on = online_round(su)
-    pw = {v.name: (v.cue.reshape(v.height, v.width) > su["cfg"].baselines.pairwise_threshold).numpy()
-          for v in det.state.views}
-    ref = refine(det.state, progress=None)
-    gt = su["gt"]
-    rows[key] = {"pairwise": scores(pw, gt)["f1"], "online": scores(on, gt)["f1"], "refined": scores(ref, gt)["f1"],
-                 "flagged_online": float(np.mean([m.mean() for m in on.values()])),
-                 "flagged_refined": float(np.mean([m.mean() for m in ref.values()]))}
-    print(key, " ".join(f"{k} {v:.4f}" for k, v in rows[key].items()), flush=True)
-    out.write_text(json.dumps(rows, indent=1))
+def main():
+    out, tag = Path(sys.argv[1]), sys.argv[2]
+    rows = json.loads(out.read_text()) if out.exists() else {}
+    for scene in map(Path, sys.argv[3:]):
+        key = f"{tag}|{scene.name}"
+        if key in rows:
+            continue
+        su = scene_setup(scene)
+        su["cfg"] = ChangeConfig.preset("cpu", parse(tag))
+        det, on = online_round(su)
+        pw = {v.name: (v.cue.reshape(v.height, v.width) > su["cfg"].baselines.pairwise_threshold).numpy()
+              for v in det.state.views}
+        ref = refine(det.state, progress=None)
+        gt = su["gt"]
+        rows[key] = {"pairwise": scores(pw, gt)["f1"], "online": scores(on, gt)["f1"], "refined": scores(ref, gt)["f1"],
+                     "flagged_online": float(np.mean([m.mean() for m in on.values()])),
+                     "flagged_refined": float(np.mean([m.mean() for m in ref.values()]))}
+        print(key, " ".join(f"{k} {v:.4f}" for k, v in rows[key].items()), flush=True)
+        out.write_text(json.dumps(rows, indent=1))
+
+
+if __name__ == "__main__":
+    main()
