@@ -185,7 +185,10 @@ class FusionConfig(BaseModel):
                                        "Every step moves d by about lr (Adam), so a Gaussian with a net positive "
                                        "gradient keeps climbing: a budget that does not grow with the views "
                                        "(3000 steps for 4 photos) spreads changes over whole Gaussians and "
-                                       "surfaces; measured on the dev and real suites (README)")
+                                       "surfaces; measured on the dev and real suites (README). The cpu/gpu "
+                                       "presets use 10 (from 25): refined F1 on GT poses +0.001 on the dev mean, "
+                                       "+0.002 on the real mean, within ±0.004 on three long rounds, in 40 % of "
+                                       "the refinement's time (README, session 27)")
     refine_keeps_online: bool = Field(False, description="refined masks are the refined state's masks united "
                                       "with each frame's online mask: refinement adds what early frames missed, "
                                       "but does not unflag what a frame's own fusion flagged (most pixels it "
@@ -344,7 +347,7 @@ PAPER_CUES = {"pixel_cue": "l1_dssim", "feature_upsample": 1.0, "pixel_quantile"
 PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "offline_steps": 3000, "reservoir_views": 0,
                 "refine_block_views": 0}
 #: this project's masks and refinement (chosen on the dev and real suites together, README)
-OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "refine_steps": None, "refine_steps_per_view": 25,
+OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "refine_steps": None, "refine_steps_per_view": 10,
               "refine_keeps_online": True, "refine_lobe": False,
               "offline_steps": None, "min_weight": 3e-3, "render_stop": True, "min_reference_alpha": 0.2,
               "project_values": True, "support_cue": 0.9, "max_value": 1.0, "snap_radius": 0.02, "value_sh_degree": 1}
