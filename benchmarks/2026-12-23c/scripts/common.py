@@ -71,3 +71,29 @@ def online_round(su: dict):
     online = {r.name: r.mask for r in detect_online(su["ref"], su["index"], su["frames"], su["cfg"], detector=det,
                                                     poses=su["poses"], progress=False, sequential=True)}
     return det, online
+
+
+def refined_round(scene: Path, record_cues: bool = False) -> dict:
+    """One sequential online round of a scene on its GT poses (`scene_setup`, the `cpu` preset), then the
+    preset's refinement (`online.refine`) of its state. The `scene_setup` dict plus "state", "names" (frame
+    order), "online" and "refined" masks by frame, "m_online" / "m_refined": the fused change map m of each
+    frame before and after refinement, and with `record_cues` "cues": each frame's `ChangeCues.numpy()`."""
+    import oscd_core.change.online as online_module
+
+    su = scene_setup(scene)
+    recorded, compute = [], online_module.compute_cues
+    if record_cues:
+        online_module.compute_cues = lambda *a, **k: recorded.append(compute(*a, **k)) or recorded[-1]
+    try:
+        det, on = online_round(su)
+    finally:
+        online_module.compute_cues = compute
+    st = det.state
+    names = [v.name for v in st.views]
+    m_on = {v.name: st.change_map(i).numpy() for i, v in enumerate(st.views)}
+    ref = online_module.refine(st, progress=None)
+    m_ref = {v.name: st.change_map(i).numpy() for i, v in enumerate(st.views)}
+    out = {**su, "state": st, "names": names, "online": on, "refined": ref, "m_online": m_on, "m_refined": m_ref}
+    if record_cues:   # the warm-up's cues come first; the frames' are the last len(names)
+        out["cues"] = [c.numpy() for c in recorded if c.pixel.shape[0] > 10][-len(names):]
+    return out
