@@ -188,7 +188,9 @@ class FusionConfig(BaseModel):
                                        "surfaces; measured on the dev and real suites (README). The cpu/gpu "
                                        "presets use 10 (from 25): refined F1 on GT poses +0.001 on the dev mean, "
                                        "+0.002 on the real mean, within ±0.004 on three long rounds, in 40 % of "
-                                       "the refinement's time (README, session 27)")
+                                       "the steps (the 1000-frame round's refinement 75 s instead of 133 s); but "
+                                       "that round's refined F1 is now 0.026 below its 25-frame round's (README, "
+                                       "session 27)")
     refine_keeps_online: bool = Field(False, description="refined masks are the refined state's masks united "
                                       "with each frame's online mask: refinement adds what early frames missed, "
                                       "but does not unflag what a frame's own fusion flagged (most pixels it "
