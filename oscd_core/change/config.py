@@ -202,9 +202,9 @@ class FusionConfig(BaseModel):
                               "lobe serves the online masks, where each Gaussian has been seen from the directions "
                               "so far). The cpu/gpu presets use False: refined F1 +0.005 on the dev mean and +0.004 "
                               "on the real mean, 7 of 9 scenes up, s14 −0.002, s15 −0.004 (GT poses), but the "
-                              "1000-frame s15 round's refined F1 0.879 → 0.852 (README, session 26); keeping the lobe where "
-                              "many views see a Gaussian recovers that round but costs 300-frame rounds of s11 and "
-                              "s13 0.022 and 0.015 (session 27)")
+                              "1000-frame s15 round's refined F1 0.879 → 0.852 (README, session 26); keeping the "
+                              "lobe where many views see a Gaussian recovers that round but costs 300-frame rounds "
+                              "of s11 and s13 0.022 and 0.015 (session 27)")
     offline_steps: int | None = Field(3000, description="offline mode: joint steps over all frames (None: the "
                                       "online round's and its refinement's budget, (n_iter + "
                                       "refine_steps_per_view) × the views)")
