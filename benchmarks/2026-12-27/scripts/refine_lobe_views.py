@@ -31,12 +31,10 @@ def spread(st):
         cnt[seen] += 1
     return s.norm(dim=1) / cnt.clamp_min(1), cnt
 for scene in map(Path, sys.argv[2:]):
-    import os
     key = scene.name + (f"_first{os.environ['FRAMES']}" if os.environ.get("FRAMES") else "") + \
         (f"_spv{os.environ['STEPS_PER_VIEW']}" if os.environ.get("STEPS_PER_VIEW") else "")
     if key in rows: continue
     su = scene_setup(scene)
-    import os
     nf = int(os.environ.get("FRAMES", "0"))
     if nf:
         su["frames"] = su["frames"][:nf]
@@ -44,11 +42,9 @@ for scene in map(Path, sys.argv[2:]):
         su["gt"] = {k: v for k, v in su["gt"].items() if k in names_}
     det, on = online_round(su); st = det.state; gt = su["gt"]
     R, cnt = spread(st)
-    import os
     n = int(os.environ.get("STEPS_PER_VIEW", st.config.refine_steps_per_view)) * len(st.views)
     r = {"online": scores(on, gt)["f1"], "views": len(st.views),
          "R_quantiles": [float(q) for q in torch.quantile(R[cnt > 0], torch.tensor([0.1, 0.5, 0.9]))]}
-    import os
     variants = ([("lobe", None), ("one", 0.0)] if not os.environ.get("NO_BASE") else []) + [(f"n>={k}", -float(k)) for k in os.environ.get("COUNTS", "").split(",") if k]
     variants += [(f"R<{x}", float(x)) for x in os.environ.get("SPREADS", "0.98,0.95,0.9").split(",") if x]
     r["count_quantiles"] = [float(q) for q in torch.quantile(cnt[cnt > 0], torch.tensor([0.1, 0.5, 0.9]))]
