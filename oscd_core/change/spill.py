@@ -10,8 +10,9 @@ draws it. A spill thread writes them while the next frame is fused (the previous
 writes are finished at the next eviction, so which views are in RAM never depends on its
 timing) and drops the written pages from the page cache. A view's metadata (name, camera,
 sizes, its file) always stays in RAM, so `ChangeState.views` stays a plain list and every
-reader of `view.cue` / `view.col` … is unchanged: `ChangeView.__getattr__` reloads the arrays of a spilled view on first use.
-The arrays come back bit-identical, so the masks are the same as with everything in RAM.
+reader of `view.cue` / `view.col` … is unchanged: `ChangeView.__getattr__` reloads the arrays
+of a spilled view on first use. The arrays come back bit-identical, so the masks are the same
+as with everything in RAM.
 
 Reads are hidden behind compute: the online schedule's draws for the next frame are
 known in advance (they depend only on the RNG and the frame count), so `prefetch` reads
