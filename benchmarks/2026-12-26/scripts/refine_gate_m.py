@@ -2,18 +2,14 @@
 import sys, json
 import os
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../2026-12-23c/scripts"))
-from common import online_round, scene_setup
+from common import refined_round
 from pathlib import Path
 import numpy as np
-from oscd_core.change.online import refine
 from oscd_core.eval.detect import scores
 rows = {}
 for scene in map(Path, sys.argv[2:]):
-    su = scene_setup(scene); det, on = online_round(su)
-    st = det.state
-    m_on = {v.name: st.change_map(i).numpy() for i, v in enumerate(st.views)}
-    ref = refine(st, progress=None); gt = su["gt"]
-    m_ref = {v.name: st.change_map(i).numpy() for i, v in enumerate(st.views)}
+    rr = refined_round(scene)
+    on, ref, gt, m_on, m_ref = rr["online"], rr["refined"], rr["gt"], rr["m_online"], rr["m_refined"]
     r = {"online": scores(on, gt)["f1"], "refined": scores(ref, gt)["f1"]}
     for t in (0.5, 0.6, 0.7, 0.8, 0.9):
         r[f"m>{t}"] = scores({k: on[k] | (ref[k] & (m_ref[k] > t)) for k in on}, gt)["f1"]
