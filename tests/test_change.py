@@ -400,6 +400,27 @@ def test_fused_cue_mask_rule_averages_the_change_map_with_the_frame_cue(wall_sta
         st.mask(0, "vote")
 
 
+def test_online_masks_use_the_online_threshold_and_refined_masks_the_mask_threshold(wall_state):
+    from oscd_core.change.online import replay_online
+
+    g, cams, cues = wall_state
+    views = _state(g, cams, cues, min_weight=1e-3).views
+    assert FusionConfig().online_threshold() == FusionConfig().mask_threshold == 0.5   # the paper: one threshold
+    assert ChangeConfig.preset("paper").fusion.online_threshold() == 0.5
+    cfg = ChangeConfig.preset("cpu", {"fusion.min_weight": 1e-3, "fusion.online_mask_threshold": 0.3})
+    online, _, st = replay_online(g, views, cfg)
+    hand = ChangeState.create(g, cfg.fusion)
+    for i, v in enumerate(views):                     # each frame's mask when it arrives, at 0.3
+        hand.add_view(v)
+        fusion.fuse_frame(hand)
+        assert np.array_equal(online[v.name], hand.mask(i, threshold=0.3))
+        assert not (hand.mask(i) & ~hand.mask(i, threshold=0.3)).any()      # 0.5 flags a subset
+    assert sum(m.sum() for m in online.values()) > sum(hand.mask(i).sum() for i in range(len(views)))
+    for name, m in st.refined_masks().items():         # after the round: m > 0.5, united with the online masks
+        i = st.names.index(name)
+        assert np.array_equal(m, st.mask(i) | online[name])
+
+
 def test_the_fused_map_is_trusted_as_far_as_views_have_seen_its_gaussians(wall_state):
     g, cams, cues = wall_state
     moderate = [(torch.where(c > 1.0, torch.tensor(1.2), c), inside) for c, inside in cues]   # C = 1.2 in the square

@@ -120,7 +120,17 @@ class FusionConfig(BaseModel):
                                     "use 1: the 1000-frame dev s15 round 0.815 / 0.805 → 0.824 / 0.816 online / "
                                     "refined, s11's 0.829 / 0.835 → 0.828 / 0.837; 25-frame rounds and the real "
                                     "sites within ±0.004 (README)")
-    mask_threshold: float = Field(0.5, description="binary mask: m > mask_threshold")
+    mask_threshold: float = Field(0.5, description="binary mask: m > mask_threshold (refined and offline masks; "
+                                  "online ones too unless online_mask_threshold is set)")
+    online_mask_threshold: float | None = Field(None, gt=0.0, lt=1.0, description="the threshold of the masks a "
+                                                "frame gets online (None: mask_threshold). At that frame m holds "
+                                                "only the views so far, each fused for n_iter steps; refinement "
+                                                "sees them all and keeps mask_threshold. The cpu/gpu presets use "
+                                                "0.475 (GT poses, refined masks at 0.5: online dev 0.780 → 0.793, "
+                                                "real 0.959 → 0.961, refined 0.806 → 0.808 and 0.960 → 0.961). "
+                                                "0.45 scored dev 0.802 but real 0.960 and flagged 2.5 % of the "
+                                                "tests' distractor-only round (bound 2 %); 0.425 lost on real "
+                                                "(README, issue 13, session 28)")
     mask_rule: Literal["fused", "fused_cue"] = Field(
         "fused", description="'fused' = the method's m > mask_threshold (the paper); 'fused_cue' = "
         "(1 − cue_weight)·m + cue_weight·C/2 > mask_threshold: the multi-view change map blended with the frame's "
@@ -258,6 +268,10 @@ class FusionConfig(BaseModel):
                              "(fusion.split_min_fraction > 0): set one of them to 0")
         return self
 
+    def online_threshold(self) -> float:
+        """The threshold of the masks `commit` gives a frame online."""
+        return self.mask_threshold if self.online_mask_threshold is None else self.online_mask_threshold
+
     def refinement_steps(self, n_views: int) -> int:
         """The post-refinement budget of a round of `n_views` views."""
         return self.refine_steps if self.refine_steps is not None else self.refine_steps_per_view * n_views
@@ -351,8 +365,8 @@ PAPER_CUES = {"pixel_cue": "l1_dssim", "feature_upsample": 1.0, "pixel_quantile"
 PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "offline_steps": 3000, "reservoir_views": 0,
                 "refine_block_views": 0}
 #: this project's masks and refinement (chosen on the dev and real suites together, README)
-OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "refine_steps": None, "refine_steps_per_view": 10,
-              "refine_keeps_online": True, "refine_lobe": False,
+OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "online_mask_threshold": 0.475,
+              "refine_steps": None, "refine_steps_per_view": 10, "refine_keeps_online": True, "refine_lobe": False,
               "offline_steps": None, "min_weight": 3e-3, "render_stop": True, "min_reference_alpha": 0.2,
               "project_values": True, "support_cue": 0.9, "max_value": 1.0, "snap_radius": 0.02, "value_sh_degree": 1}
 

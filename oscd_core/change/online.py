@@ -256,7 +256,7 @@ class OnlineDetector:
         self.state.add_view(p.view)
         fuse_frame(self.state, self.config.fusion.n_iter if n_iter is None else n_iter)
         t1 = time.perf_counter()
-        mask = self.state.mask(len(self.state.views) - 1)
+        mask = self.state.mask(len(self.state.views) - 1, threshold=self.config.fusion.online_threshold())
         self.state.keep_online(len(self.state.views) - 1, mask)
         t2 = time.perf_counter()
         p.timings_ms.update(fusion=(t1 - t0) * 1e3, mask=(t2 - t1) * 1e3)
@@ -377,7 +377,7 @@ def replay_online(geometry: Gaussians, views: list[ChangeView], config: ChangeCo
     for v in views:
         st.add_view(v)
         fuse_frame(st, n_iter)
-        masks[v.name] = st.mask(len(st.views) - 1, rule)
+        masks[v.name] = st.mask(len(st.views) - 1, rule, cfg.fusion.online_threshold())
         st.keep_online(len(st.views) - 1, masks[v.name])
     return masks, time.perf_counter() - t0, st
 

@@ -330,14 +330,15 @@ class ChangeState:
         self.support_upto = len(self.views)
         return self.support
 
-    def mask(self, i: int, rule: str | None = None) -> np.ndarray:
+    def mask(self, i: int, rule: str | None = None, threshold: float | None = None) -> np.ndarray:
         """Binary change mask at view i (H×W bool): m > threshold (`mask_rule` 'fused'), or
         (1 − w)·m + w·C/2 > threshold with the view's own cue C and w = `cue_weight` ('fused_cue'),
-        raised towards 1 where few views have seen the pixel's Gaussians (`support_views`); m read
+        w raised towards 1 where few views have seen the pixel's Gaussians (`support_views`); m read
         as m / max(α, `alpha_floor`), the changed share of R_ref's opacity α there;
         never at pixels where R_ref's opacity is below `min_reference_alpha` (unobserved); only in
         regions that enough of the frame's own strongly changed pixels support (`support_cue`); its
-        boundary snapped to the edges of the frame and the render (`snap_radius`, views with a guide)."""
+        boundary snapped to the edges of the frame and the render (`snap_radius`, views with a guide).
+        `threshold`: default `mask_threshold` (online masks: `FusionConfig.online_threshold`)."""
         rule = rule or self.config.mask_rule
         v = self.views[i]
         alpha = self.reference_alpha(i) if self.config.support_views > 0 or self.config.min_reference_alpha > 0 \
@@ -357,7 +358,7 @@ class ChangeState:
             m = (1.0 - w) * m + w * 0.5 * v.cue.reshape(v.height, v.width)
         elif rule != "fused":
             raise ValueError(f"unknown mask rule {rule!r}; choose 'fused' or 'fused_cue'")
-        mask = m > self.config.mask_threshold
+        mask = m > (self.config.mask_threshold if threshold is None else threshold)
         observed = alpha.numpy() >= self.config.min_reference_alpha if self.config.min_reference_alpha > 0 else None
         mask = mask.numpy()
         if observed is not None:
