@@ -73,11 +73,12 @@ def online_round(su: dict):
     return det, online
 
 
-def refined_round(scene: Path, record_cues: bool = False) -> dict:
+def refined_round(scene: Path, record_cues: bool = False, before_refine=None) -> dict:
     """One sequential online round of a scene on its GT poses (`scene_setup`, the `cpu` preset), then the
     preset's refinement (`online.refine`) of its state. The `scene_setup` dict plus "state", "names" (frame
     order), "online" and "refined" masks by frame, "m_online" / "m_refined": the fused change map m of each
-    frame before and after refinement, and with `record_cues` "cues": each frame's `ChangeCues.numpy()`."""
+    frame before and after refinement, with `record_cues` "cues": each frame's `ChangeCues.numpy()`, and with
+    `before_refine` (a function of the state) "before": what it returned just before refinement."""
     import oscd_core.change.online as online_module
 
     su = scene_setup(scene)
@@ -91,9 +92,11 @@ def refined_round(scene: Path, record_cues: bool = False) -> dict:
     st = det.state
     names = [v.name for v in st.views]
     m_on = {v.name: st.change_map(i).numpy() for i, v in enumerate(st.views)}
+    before = before_refine(st) if before_refine is not None else None
     ref = online_module.refine(st, progress=None)
     m_ref = {v.name: st.change_map(i).numpy() for i, v in enumerate(st.views)}
-    out = {**su, "state": st, "names": names, "online": on, "refined": ref, "m_online": m_on, "m_refined": m_ref}
+    out = {**su, "state": st, "names": names, "online": on, "refined": ref, "m_online": m_on, "m_refined": m_ref,
+           "before": before}
     if record_cues:   # the warm-up's cues come first; the frames' are the last len(names)
         out["cues"] = [c.numpy() for c in recorded if c.pixel.shape[0] > 10][-len(names):]
     return out
