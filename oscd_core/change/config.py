@@ -58,6 +58,24 @@ class CueConfig(BaseModel):
                                          "fusion spread them. In px, not a share of the frame: a σ near "
                                          "XFeat's cells relights changes away too (4 px cost the 160-px test "
                                          "site 0.11 online F1; README, issue 13, session 17). 0 = off (the paper)")
+    feature_guide_radius: int = Field(16, ge=0, description="C_feat is refitted to the edges of the frame "
+                                      "and the render (the guided filter of `snap`, both images as a 6-channel "
+                                      "guide) over windows of this radius, px of the processed frame, before C is "
+                                      "formed. XFeat's map is at a quarter of the frame's resolution, so C_feat "
+                                      "spills 10-20 px past a changed object onto the ground beside it, and the "
+                                      "fusion spread the spill (dev s15: refined below online). Where the "
+                                      "images are flat the filter smooths the cue over the window instead. In "
+                                      "px, as feature_relight_sigma: the spill is a matter of XFeat's cells. "
+                                      "GT poses, with the online threshold 0.465: dev online / refined 0.793 / "
+                                      "0.808 → 0.791 / 0.809, real 0.961 / 0.961 → 0.961 / 0.961, change-free "
+                                      "dev rounds 0.39 / 0.29 % → 0.25 / 0.05 % flagged online, s15 refined "
+                                      "0.877 → 0.900. 0 = off (the paper; README, issue 13, session 29)")
+    feature_guide_eps: float = Field(1e-3, gt=0.0, description="the guided filter's regulariser (colours in "
+                                     "[0, 1]): larger follows only stronger edges")
+    feature_guide_subsample: int = Field(4, ge=1, description="the filter's window statistics on images shrunk "
+                                         "this many times (the fast guided filter; C_feat itself comes from a "
+                                         "quarter-resolution grid): about 5 ms a 320x240 frame at 4, 22 at 2, 53 "
+                                         "exact (1); 2 and 4 scored alike (README, session 29)")
     colour_floor: float = Field(0.5, ge=0.0, description="the colour cue C_col: the windowed chromaticity "
                                 "difference (the chroma term of C_pix) min–max normalised like C_pix, over a range "
                                 "of at least this, in raw Σ_c|Δ chromaticity| units. C = C_pix + feature_weight·"
@@ -126,11 +144,11 @@ class FusionConfig(BaseModel):
                                                 "frame gets online (None: mask_threshold). At that frame m holds "
                                                 "only the views so far, each fused for n_iter steps; refinement "
                                                 "sees them all and keeps mask_threshold. The cpu/gpu presets use "
-                                                "0.475 (GT poses, refined masks at 0.5: online dev 0.780 → 0.793, "
-                                                "real 0.959 → 0.961, refined 0.806 → 0.808 and 0.960 → 0.961). "
-                                                "0.45 scored dev 0.802 but real 0.960 and flagged 2.5 % of the "
-                                                "tests' distractor-only round (bound 2 %); 0.425 lost on real "
-                                                "(README, issue 13, session 28)")
+                                                "0.465 (session 29, with the refitted C_feat, "
+                                                "cues.feature_guide_radius: 0.46 flagged 1.99 % of the tests' "
+                                                "distractor-only round, bound 2 %; session 28 chose 0.475 without "
+                                                "it: GT poses, online dev 0.780 → 0.793, real 0.959 → 0.961 "
+                                                "against 0.5; 0.45 flagged 2.5 % of that round; README, issue 13)")
     mask_rule: Literal["fused", "fused_cue"] = Field(
         "fused", description="'fused' = the method's m > mask_threshold (the paper); 'fused_cue' = "
         "(1 − cue_weight)·m + cue_weight·C/2 > mask_threshold: the multi-view change map blended with the frame's "
@@ -360,12 +378,13 @@ class ChangeConfig(BaseModel):
 #: own resolution, plain min–max normalisation of both cues, no floors, the frame's features as captured,
 #: no colour cue
 PAPER_CUES = {"pixel_cue": "l1_dssim", "feature_upsample": 1.0, "pixel_quantile": 1.0, "pixel_floor": 0.0,
-              "feature_floor": 0.0, "feature_relight_sigma": 0.0, "colour_floor": 0.0}
+              "feature_floor": 0.0, "feature_relight_sigma": 0.0, "feature_guide_radius": 0,
+              "colour_floor": 0.0}
 #: the paper's masks and refinement: m > 0.5, a fixed 3000 steps after the round, uniform draws
 PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "offline_steps": 3000, "reservoir_views": 0,
                 "refine_block_views": 0}
 #: this project's masks and refinement (chosen on the dev and real suites together, README)
-OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "online_mask_threshold": 0.475,
+OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "online_mask_threshold": 0.465,
               "refine_steps": None, "refine_steps_per_view": 10, "refine_keeps_online": True, "refine_lobe": False,
               "offline_steps": None, "min_weight": 3e-3, "render_stop": True, "min_reference_alpha": 0.2,
               "project_values": True, "support_cue": 0.9, "max_value": 1.0, "snap_radius": 0.02, "value_sh_degree": 1}

@@ -319,6 +319,23 @@ def feature_cue(f_inf: torch.Tensor, f_ren: torch.Tensor, height: int, width: in
     return robust_minmax(up, 1.0, eps, floor) if normalise else up
 
 
+def edge_aware(cue: torch.Tensor, inference: torch.Tensor, rendered: torch.Tensor, radius: int,
+               eps: float, subsample: int = 1) -> torch.Tensor:
+    """`cue` (H×W in [0, 1]) refitted to the edges of the frame and the render (1×3×H×W each): the
+    guided filter (`snap.guided_filter`, compiled) with both images as a 6-channel guide, clipped to
+    [0, 1]. In each (2·radius+1)² window the cue becomes an affine function of the two images'
+    colours, so a cue upsampled from a coarse grid stops at the object's outline instead of spilling
+    past it (`feature_guide_radius`). `subsample`: the fast guided filter's shrinking."""
+    from . import snap
+
+    guide = torch.cat([inference[0], rendered[0]], 0).double()
+    if snap._fast_guided is not None:
+        out = torch.from_numpy(snap.fast_guided_filter(guide.numpy(), cue.double().numpy(), radius, eps, subsample))
+    else:  # pragma: no cover - numba is a dependency
+        out = snap.guided_filter(guide, cue.double(), radius, eps, subsample)
+    return out.float().clamp_(0.0, 1.0)
+
+
 @dataclass
 class ChangeCues:
     """The cue maps of one frame (H×W float32): C_pix, C_feat, C = C_pix + w·max(C_feat, C_col)
@@ -365,5 +382,8 @@ def compute_cues(inference, rendered, config: CueConfig | None = None,
         fa = ext(ia) if inference_features is None else inference_features.float().cpu()
         fb = ext(ib)
         cfeat = feature_cue(fa, fb, H, W, ext.valid_fraction(W, H), cfg.eps, floor=cfg.feature_range_floor())
+        if cfg.feature_guide_radius > 0:
+            cfeat = edge_aware(cfeat, a, b, cfg.feature_guide_radius, cfg.feature_guide_eps,
+                               cfg.feature_guide_subsample)
     comb = cpix + cfg.feature_weight * (cfeat if ccol is None else torch.maximum(cfeat, ccol))
     return ChangeCues(cpix, cfeat, comb, s if keep_ssim else None, ccol)
