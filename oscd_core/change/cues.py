@@ -328,12 +328,13 @@ def edge_aware(cue: torch.Tensor, inference: torch.Tensor, rendered: torch.Tenso
     past it (`feature_guide_radius`). `subsample`: the fast guided filter's shrinking."""
     from . import snap
 
-    guide = torch.cat([inference[0], rendered[0]], 0).double()
+    guide = torch.cat([inference[0], rendered[0]], 0).detach().cpu().double()
+    p = cue.detach().cpu().double()
     if snap._fast_guided is not None:
-        out = torch.from_numpy(snap.fast_guided_filter(guide.numpy(), cue.double().numpy(), radius, eps, subsample))
+        out = torch.from_numpy(snap.fast_guided_filter(guide.numpy(), p.numpy(), radius, eps, subsample))
     else:  # pragma: no cover - numba is a dependency
-        out = snap.guided_filter(guide, cue.double(), radius, eps, subsample)
-    return out.float().clamp_(0.0, 1.0)
+        out = snap.guided_filter(guide, p, radius, eps, subsample)
+    return out.float().clamp_(0.0, 1.0).to(cue.device)
 
 
 @dataclass
