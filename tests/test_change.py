@@ -658,7 +658,7 @@ def test_feature_cue_refitted_to_the_edges_stops_at_the_object_and_keeps_it():
     """XFeat's cue is at a quarter of the frame's resolution, so it spills past a changed object onto
     the ground beside it. Refitted to the edges of the frame and the render (`edge_aware`, the cpu
     preset's C_feat), the ring beside a patch of new texture loses several times more of it than the
-    patch does (measured: the ring 10–12 % on four textures, the patch 1–3 %)."""
+    patch does (measured on stones, wood, noise and tiles: the ring 10–12 %, the patch 1–3 %)."""
     from oscd_core.change.cues import _to_chw, compute_cues, edge_aware, get_dense_features
     from oscd_core.synthetic.textures import make_texture
 
