@@ -225,6 +225,7 @@ def test_sparse_path_matches_autograd_rasteriser(wall_state):
 @pytest.mark.parametrize("settings", [
     {}, {"regulariser": False}, {"project_values": True, "max_value": 1.0},
     {"value_sh_degree": 1, "project_values": True, "max_value": 1.0}, {"value_sh_degree": 1},
+    {"value_sh_degree": 1, "decay_views": 1}, {"decay_views": 2, "decay_power": 1.0},
 ])
 def test_compiled_fusion_step_is_the_torch_step(wall_state, settings):
     """`fusion_step` on the sparse path runs the compiled step (`change.step`); over 60 steps
@@ -238,6 +239,8 @@ def test_compiled_fusion_step_is_the_torch_step(wall_state, settings):
     x = fusion.pre_values(st.d, st.config, st.lobe_at(st.views[0]))
     assert bool((x < 0).any()) and bool((x > 1).any())
     assert step.available(st, st.views[0], None)
+    if settings.get("decay_views"):
+        assert float(st.step_scale().min()) < 1.0 and st.step_scale().shape == st.d.shape   # step sizes exercised
     fast, ref = st.fork(), st.fork()
     for k in range(60):
         v = ref.views[k % len(cams)]
@@ -252,6 +255,34 @@ def test_compiled_fusion_step_is_the_torch_step(wall_state, settings):
         assert float(b.abs().max()) > 0 and float((a - b).abs().max()) <= rel * float(b.abs().max()), settings
     if settings.get("max_value"):
         assert float(fast.d[..., 0].max() if fast.d.dim() == 2 else fast.d.max()) <= fusion.value_ceiling(fast.config) + 1e-6
+
+
+def test_step_size_decays_with_the_views_that_see_a_gaussian(wall_state):
+    """`fusion.decay_views` K: a Gaussian seen by n views steps min(1, K/n)^p times the constant-lr
+    step (n from `view_support`), so those seen by at most K views step as before; the mv3dcd
+    baseline's own fit keeps the constant lr."""
+    g, cams, cues = wall_state
+    plain = _state(g, cams, cues)
+    n = plain.view_support().clone()
+    assert int(n.max()) == len(cams) >= 3 and int(n.min()) == 0
+    k = 2
+    for power in (0.5, 1.0):
+        st = _state(g, cams, cues, decay_views=k, decay_power=power)
+        want = torch.clamp(k / n.clamp_min(1.0), max=1.0) ** power
+        assert torch.allclose(st.step_scale(), want) and st.step_scale().shape == st.d.shape
+        a, b = plain.fork(), st.fork()
+        fusion.fusion_step(a, 0)
+        fusion.fusion_step(b, 0)
+        da, db = a.d - plain.d, b.d - st.d
+        moved = da.abs() > 1e-6
+        assert int(moved.sum()) > 100 and bool(((n > k) & moved).any()) and bool(((n <= k) & moved).any())
+        assert torch.allclose(db[moved], da[moved] * want[moved], rtol=1e-4, atol=1e-8), power
+    st = _state(g, cams, cues, decay_views=k, split_min_fraction=0.2)   # split children: their origin's factor
+    most = torch.argsort(n, descending=True)[:2]
+    st.ensure_splits().split(most, torch.zeros(2, dtype=torch.int64))
+    st.d = torch.cat([st.d, st.d[most]])
+    sc = st.step_scale()
+    assert sc.shape == st.d.shape and bool((sc[most] < 1).all()) and torch.equal(sc[-2:], sc[most])
 
 
 def test_online_render_backends_give_the_same_views(wall_state):

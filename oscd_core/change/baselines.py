@@ -61,7 +61,7 @@ def mv3dcd_masks(geometry: Gaussians, views: list[ChangeView], cues: dict[str, C
     b = cfg.baselines
     fc = cfg.fusion.model_copy(update={"lr": b.mv3dcd_lr, "mask_rule": "fused",   # its masks: m > 0.5 only
                                        "support_cue": 0.0, "max_value": None, "snap_radius": 0.0,
-                                       "value_sh_degree": 0})   # its own fit of one value per Gaussian
+                                       "value_sh_degree": 0, "decay_views": 0})   # its own fit: one value per Gaussian
     st = ChangeState.create(geometry, fc)
     st.views = list(views)
 

@@ -204,6 +204,16 @@ class FusionConfig(BaseModel):
     current_frame_prob: float = Field(1 / 3, description="probability that a step uses the current frame")
     lr: float = Field(0.01, description="Adam learning rate of d; not fixed by the paper: chosen by an lr sweep "
                       "(0.0025, 0.005, 0.01, 0.02, 0.05) on dev scene bench_indoor_ff_s11 and the tiny site")
+    decay_views: int = Field(0, ge=0, description="each Gaussian's own step size: once more than this many views "
+                             "have seen it (≥ 1 px of weight each, `ChangeState.view_support`), it steps "
+                             "lr·(decay_views / n)^decay_power, n its views so far, so that over a long round its "
+                             "value settles on the evidence of its views instead of being pushed further by every "
+                             "frame's steps (0: off, the paper's constant lr). The cpu/gpu presets use 25 with power "
+                             "1, so rounds of at most 25 frames fuse as before: the 1000-frame dev s15 round online "
+                             "/ refined 0.878 / 0.867 → 0.889 / 0.884 (its 25-frame round 0.901 / 0.898), 300-frame "
+                             "s13 +0.006 / +0.002, s11 +0.001 / −0.008 (README, session 30)")
+    decay_power: float = Field(1.0, gt=0.0, le=1.0, description="see `decay_views` (1: a running mean's 1/n; "
+                               "0.5 gave the 1000-frame round 0.883 / 0.872)")
     beta1: float = 0.9
     beta2: float = 0.999
     adam_eps: float = Field(1e-15, description="Adam epsilon (3DGS)")
@@ -387,7 +397,8 @@ PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "offline_steps": 300
 OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "online_mask_threshold": 0.465,
               "refine_steps": None, "refine_steps_per_view": 10, "refine_keeps_online": True, "refine_lobe": False,
               "offline_steps": None, "min_weight": 3e-3, "render_stop": True, "min_reference_alpha": 0.2,
-              "project_values": True, "support_cue": 0.9, "max_value": 1.0, "snap_radius": 0.02, "value_sh_degree": 1}
+              "project_values": True, "support_cue": 0.9, "max_value": 1.0, "snap_radius": 0.02, "value_sh_degree": 1,
+              "decay_views": 25, "decay_power": 1.0}
 
 CHANGE_PRESETS: dict[str, dict] = {
     # 2-core CPU (the default): frames up to 640 px (the 320x240 dev suite at full size), the

@@ -90,7 +90,8 @@ def loss_and_grad_autograd(state: ChangeState, view: ChangeView, d: torch.Tensor
 
 
 def adam_update(state: ChangeState, grad: torch.Tensor) -> None:
-    """One Adam step on d (same arithmetic as torch.optim.Adam)."""
+    """One Adam step on d (same arithmetic as torch.optim.Adam; with `fusion.decay_views`, each
+    Gaussian's step scaled by `ChangeState.step_scale`)."""
     cfg = state.config
     state.step += 1
     b1, b2 = cfg.beta1, cfg.beta2
@@ -99,7 +100,11 @@ def adam_update(state: ChangeState, grad: torch.Tensor) -> None:
     bc1 = 1 - b1 ** state.step
     bc2 = 1 - b2 ** state.step
     denom = (state.exp_avg_sq.sqrt() / math.sqrt(bc2)).add_(cfg.adam_eps)
-    state.d.addcdiv_(state.exp_avg, denom, value=-cfg.lr / bc1)
+    scale = state.step_scale()
+    if scale is None:
+        state.d.addcdiv_(state.exp_avg, denom, value=-cfg.lr / bc1)
+    else:   # each Gaussian's own step size (`fusion.decay_views`)
+        state.d.sub_(state.exp_avg / denom * scale * (cfg.lr / bc1))
     d0 = state.d if state.d.dim() == 1 else state.d[:, 0]   # the projections bound the constant term
     if cfg.project_values:
         d0.clamp_(min=value_floor(cfg))

@@ -330,6 +330,27 @@ class ChangeState:
         self.support_upto = len(self.views)
         return self.support
 
+    def step_scale(self) -> torch.Tensor | None:
+        """The factor of each Adam step of d (`fusion.decay_views` K, `decay_power` p), shaped as
+        d (a Gaussian's row repeats its factor): min(1, K / n)^p, n the views so far that see the
+        Gaussian (a split child: the Gaussian it came from); None when off. Cached until a view joins or d changes shape."""
+        k = self.config.decay_views
+        if k <= 0:
+            return None
+        key = (len(self.views), tuple(self.d.shape))
+        cached = self.__dict__.get("_step_scale")
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        n = self.view_support()
+        if self.splits is not None:   # a split child counts the views of the Gaussian it came from
+            n = n[self.splits.origin]
+        scale = torch.clamp(k / n.clamp_min(1.0), max=1.0).pow_(self.config.decay_power).float()
+        if self.d.dim() == 2:
+            scale = scale[:, None].expand(self.d.shape)
+        scale = scale.contiguous()
+        self._step_scale = (key, scale)
+        return scale
+
     def mask(self, i: int, rule: str | None = None, threshold: float | None = None) -> np.ndarray:
         """Binary change mask at view i (H×W bool): m > threshold (`mask_rule` 'fused'), or
         (1 − w)·m + w·C/2 > threshold with the view's own cue C and w = `cue_weight` ('fused_cue'),

@@ -10,7 +10,8 @@ compiled loop 1.8–2.5 ms):
 2. `_pixels`: per pixel M̃ = sigmoid(clamp(m, 0, 1)), the loss, and ∂L/∂m (it needs the mean
    of M̃, the regulariser's); ∂L/∂c = Wᵀ·∂L/∂m;
 3. `_gradient`: ∂L/∂d, the clamps' masks and the lobe's directions;
-4. `_adam` over the flat d and moments, then `_project` of d₀.
+4. `_adam` over the flat d and moments (each Gaussian's step scaled by `ChangeState.step_scale`
+   where `fusion.decay_views` is set), then `_project` of d₀.
 The arithmetic is the torch step's in float32 (the loss's sums in float64), so the two agree to
 rounding (tested); `fusion.fusion_step` takes this path unless `fusion.compiled` is off or
 Gaussians were split.
@@ -99,6 +100,15 @@ if njit is not None:
             d[i] = d[i] - step_size * (m1[i] / (np.sqrt(m2[i]) / sqrt_bc2 + eps))
 
     @njit(cache=True, nogil=True, error_model="numpy")
+    def _adam_scaled(d, m1, m2, g, b1, b2, step_size, sqrt_bc2, eps, scale):
+        """`_adam` with each element's step scaled by scale[i] (`fusion.decay_views`)."""
+        a1, a2 = np.float32(1.0) - b1, np.float32(1.0) - b2
+        for i in range(d.shape[0]):
+            m1[i] = m1[i] * b1 + a1 * g[i]
+            m2[i] = m2[i] * b2 + a2 * g[i] * g[i]
+            d[i] = d[i] - step_size * scale[i] * (m1[i] / (np.sqrt(m2[i]) / sqrt_bc2 + eps))
+
+    @njit(cache=True, nogil=True, error_model="numpy")
     def _project(d, project, floor, has_ceil, ceil):
         for i in range(d.shape[0]):
             if project:
@@ -106,7 +116,7 @@ if njit is not None:
             if has_ceil:
                 d[i, 0] = min(d[i, 0], ceil)
 else:  # pragma: no cover
-    _values = _pixels = _gradient = _adam = _project = None
+    _values = _pixels = _gradient = _adam = _adam_scaled = _project = None
 
 
 def available(state, view, extra) -> bool:
@@ -139,7 +149,12 @@ def fused_step(state, view) -> float:
     bc1 = 1 - cfg.beta1 ** state.step
     bc2 = 1 - cfg.beta2 ** state.step
     flat = lambda t: t.numpy().reshape(-1)  # noqa: E731
-    _adam(flat(state.d), flat(state.exp_avg), flat(state.exp_avg_sq), g.reshape(-1), f(cfg.beta1), f(cfg.beta2),
-          f(cfg.lr / bc1), f(math.sqrt(bc2)), f(cfg.adam_eps))
+    scale = state.step_scale()
+    if scale is None:
+        _adam(flat(state.d), flat(state.exp_avg), flat(state.exp_avg_sq), g.reshape(-1), f(cfg.beta1), f(cfg.beta2),
+              f(cfg.lr / bc1), f(math.sqrt(bc2)), f(cfg.adam_eps))
+    else:
+        _adam_scaled(flat(state.d), flat(state.exp_avg), flat(state.exp_avg_sq), g.reshape(-1), f(cfg.beta1),
+                     f(cfg.beta2), f(cfg.lr / bc1), f(math.sqrt(bc2)), f(cfg.adam_eps), flat(scale))
     _project(d, bool(cfg.project_values), f(value_floor(cfg)), has_max, f(value_ceiling(cfg) if has_max else 0.0))
     return float(loss)
