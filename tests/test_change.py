@@ -259,8 +259,8 @@ def test_compiled_fusion_step_is_the_torch_step(wall_state, settings):
 
 def test_step_size_decays_with_the_views_that_see_a_gaussian(wall_state):
     """`fusion.decay_views` K: a Gaussian seen by n views steps min(1, K/n)^p times the constant-lr
-    step (n from `view_support`), so those seen by at most K views step as before; the mv3dcd
-    baseline's own fit keeps the constant lr."""
+    step (n from `view_support`), so those seen by at most K views step as before; a split child
+    takes its origin's factor; a pickled state recomputes the factors (they are not stored)."""
     g, cams, cues = wall_state
     plain = _state(g, cams, cues)
     n = plain.view_support().clone()
@@ -283,6 +283,8 @@ def test_step_size_decays_with_the_views_that_see_a_gaussian(wall_state):
     st.d = torch.cat([st.d, st.d[most]])
     sc = st.step_scale()
     assert sc.shape == st.d.shape and bool((sc[most] < 1).all()) and torch.equal(sc[-2:], sc[most])
+    back = pickle.loads(pickle.dumps(st))
+    assert "_step_scale" not in back.__dict__ and torch.equal(back.step_scale(), sc)
 
 
 def test_online_render_backends_give_the_same_views(wall_state):

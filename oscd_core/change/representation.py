@@ -330,10 +330,16 @@ class ChangeState:
         self.support_upto = len(self.views)
         return self.support
 
+    def __getstate__(self):
+        s = dict(self.__dict__)
+        s.pop("_step_scale", None)    # recomputed from the views when needed (`step_scale`)
+        return s
+
     def step_scale(self) -> torch.Tensor | None:
         """The factor of each Adam step of d (`fusion.decay_views` K, `decay_power` p), shaped as
         d (a Gaussian's row repeats its factor): min(1, K / n)^p, n the views so far that see the
-        Gaussian (a split child: the Gaussian it came from); None when off. Cached until a view joins or d changes shape."""
+        Gaussian (a split child: the Gaussian it came from); None when off. Cached until a view
+        joins or d changes shape; not pickled."""
         k = self.config.decay_views
         if k <= 0:
             return None
