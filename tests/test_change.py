@@ -283,8 +283,10 @@ def test_step_size_decays_with_the_views_that_see_a_gaussian(wall_state):
     st.d = torch.cat([st.d, st.d[most]])
     sc = st.step_scale()
     assert sc.shape == st.d.shape and bool((sc[most] < 1).all()) and torch.equal(sc[-2:], sc[most])
+    st.config = st.config.model_copy(update={"decay_power": 0.5})   # a new setting, new factors
+    assert torch.allclose(st.step_scale()[most], sc[most].sqrt())
     back = pickle.loads(pickle.dumps(st))
-    assert "_step_scale" not in back.__dict__ and torch.equal(back.step_scale(), sc)
+    assert "_step_scale" not in back.__dict__ and torch.equal(back.step_scale(), st.step_scale())
 
 
 def test_online_render_backends_give_the_same_views(wall_state):

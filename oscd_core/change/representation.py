@@ -339,11 +339,11 @@ class ChangeState:
         """The factor of each Adam step of d (`fusion.decay_views` K, `decay_power` p), shaped as
         d (a Gaussian's row repeats its factor): min(1, K / n)^p, n the views so far that see the
         Gaussian (a split child: the Gaussian it came from); None when off. Cached until a view
-        joins or d changes shape; not pickled."""
+        joins, d changes shape or the setting changes; not pickled."""
         k = self.config.decay_views
         if k <= 0:
             return None
-        key = (len(self.views), tuple(self.d.shape))
+        key = (len(self.views), tuple(self.d.shape), k, self.config.decay_power)
         cached = self.__dict__.get("_step_scale")
         if cached is not None and cached[0] == key:
             return cached[1]
