@@ -227,8 +227,8 @@ class FusionConfig(BaseModel):
                                        "presets use 10 (from 25): refined F1 on GT poses +0.001 on the dev mean, "
                                        "+0.002 on the real mean, within ±0.004 on three long rounds, in 40 % of "
                                        "the steps (the 1000-frame round's refinement 75 s instead of 133 s); but "
-                                       "that round's refined F1 is now 0.026 below its 25-frame round's (README, "
-                                       "session 27)")
+                                       "that round's refined F1 was then 0.026 below its 25-frame round's (README, "
+                                       "session 27; 0.014 with `decay_views`, session 30)")
     refine_keeps_online: bool = Field(False, description="refined masks are the refined state's masks united "
                                       "with each frame's online mask: refinement adds what early frames missed, "
                                       "but does not unflag what a frame's own fusion flagged (most pixels it "
