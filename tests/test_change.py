@@ -21,6 +21,7 @@ from oscd_core.change import (ChangeConfig, ChangeState, CueConfig, FusionConfig
                               compute_cues, detect_online, frames_from_folder, refine)
 from oscd_core.change import fusion
 from oscd_core.change.cues import feature_cue, pixel_cue
+from oscd_core.change.pipeline import pipelined
 from oscd_core.change.representation import value_floor
 from oscd_core.gaussians import Gaussians, rgb_to_sh
 
@@ -1053,10 +1054,12 @@ def test_distractor_only_round_gives_near_empty_online_masks(distractor_round):
     # the fused map alone: measured 0.7 % on tiny seed 1 (pairwise 3.5 %); the default masks blend
     # in the frame's own cue (cue_weight 0.75, chosen on the dev and real suites): 1.86 % here against
     # pairwise 2.53 % (0.73×). Pairwise thresholds the same cue, and C_feat's refit to the images'
-    # edges lowered it more (2.83 → 2.53 %) than the fused masks (1.91 → 1.86 %; session 29)
+    # edges lowered it more (2.83 → 2.53 %) than the fused masks (1.91 → 1.86 %; session 29). The
+    # tiny reference is trained afresh, and its float rounding follows the CPU: session 31's machine
+    # (AVX-512) gave 2.14 % against 2.86 % (0.75×), so the bound leaves room above both
     online, _, pairwise, fused_only = distractor_round
     assert fused_only < 0.01, fused_only
-    assert online < 0.75 * pairwise, (online, pairwise)
+    assert online < 0.8 * pairwise, (online, pairwise)
 
 
 @pytest.mark.slow
@@ -1146,7 +1149,7 @@ def _compare_results(a, b):
             assert np.array_equal(x.mask, y.mask), x.name
 
 
-@pytest.mark.parametrize("loop", [{}, {"loop.workers": "localise|render+cues"}, {"loop.workers": "localise+render+cues"}, {"loop.queue_depth": 2}])
+@pytest.mark.parametrize("loop", [{}, {"loop.workers": 0}, {"loop.workers": 2}, {"loop.in_flight": 1}])
 def test_pipelined_loop_gives_the_sequential_results(wall_state, loop):
     g, cams, _ = wall_state
     frames, known = _tagged_round(cams)
@@ -1163,6 +1166,53 @@ def test_pipelined_loop_gives_the_sequential_results(wall_state, loop):
     assert [r.name for r in pd.results] == [f.name for f in frames]
     r_seq, r_pipe = sd.refine(20), pd.refine(20)
     assert all(np.array_equal(r_seq[n], r_pipe[n]) for n in r_seq)
+
+
+def test_pipelined_spreads_the_stages_over_the_threads_and_keeps_the_order():
+    """`pipelined` on its own: every item's stages run in order and the results come in source
+    order, whichever thread ran each stage (stage times drawn at random); the calling thread
+    takes stages when it has nothing to consume, so with slow stages and a quick consumer both
+    threads run them; no more than `in_flight` items are read ahead of the last one consumed."""
+    rng = np.random.default_rng(0)
+    delays = rng.uniform(0.0, 0.01, size=(24, 3))
+    ran: dict[int, set[str]] = {0: set(), 1: set(), 2: set()}
+    read, consumed, ahead = [], [], []
+
+    def source():
+        for i in range(24):
+            read.append(i)
+            ahead.append(len(read) - len(consumed))
+            yield (i, [])
+
+    def stage(k):
+        def run(item):
+            i, done = item
+            time.sleep(delays[i, k])
+            ran[k].add(threading.current_thread().name)
+            return i, done + [k]
+        return run
+
+    def consume(item):
+        consumed.append(item[0])
+        return item
+
+    out = list(pipelined(source(), [stage(0), stage(1), stage(2)], consume, workers=1, in_flight=3, name="test-pipe"))
+    assert out == [(i, [0, 1, 2]) for i in range(24)]
+    names = set().union(*ran.values())
+    assert names == {"test-pipe-0", threading.current_thread().name}
+    assert max(ahead) <= 3
+    assert not [t for t in threading.enumerate() if t.name.startswith("test-pipe")]
+
+
+def test_pipelined_without_workers_runs_every_stage_in_the_calling_thread():
+    ran = set()
+
+    def stage(x):
+        ran.add(threading.current_thread().name)
+        return x * 2
+
+    assert list(pipelined(range(5), [stage, stage], lambda x: x + 1, workers=0, name="test-pipe")) == [1, 5, 9, 13, 17]
+    assert ran == {threading.current_thread().name}
 
 
 def _online_workers() -> list[threading.Thread]:
@@ -1189,7 +1239,7 @@ def test_pipelined_loop_stops_its_workers_when_the_consumer_stops_early(wall_sta
     gen.close()
     assert not _online_workers()
     assert torch.get_num_threads() == before         # ... restored when it stops
-    assert len(read) <= 2 + 3     # the two results, plus at most the frames in flight (queue depth 1)
+    assert len(read) <= 2 + cfg.loop.in_flight     # the two results, plus at most the frames in flight
 
 
 def test_pipelined_loop_raises_a_stage_error_in_order_and_stops(wall_state):

@@ -177,6 +177,60 @@ def test_numba_render_stop_keeps_the_weights_and_bounds_the_colour():
     assert n_stop < 0.9 * n_full
 
 
+def test_numba_render_is_the_same_on_one_or_two_threads_and_from_two_threads_at_once():
+    """One intra-op thread runs the serial twins of the parallel kernels, two run the kernels
+    themselves: the same render, weights, Wᵀ and gradients, bit for bit. Two Python threads
+    rendering at once (the pipelined loop) take the twins and get the same arrays (the parallel
+    kernels launched from two threads at once abort the process in numba's work-queue layer)."""
+    import threading
+
+    from oscd_core.render.numba_backend import render_with_weights
+
+    g = random_scene(300, 12, degree=0)
+    cam = camera(48, 32)
+    colors = torch.rand(len(g), 3)
+
+    def run():
+        rgb, csr = render_with_weights(g, cam, colors, 1e-3)
+        c = colors.clone().requires_grad_(True)
+        out = rasterize(g, cam, backend="numba", override_color=c)
+        out.color.square().sum().backward()
+        return rgb, (csr.crow, csr.col, csr.val, *csr.transpose()), out.color.detach(), c.grad
+
+    before = torch.get_num_threads()
+    got = {}
+    try:
+        for n in (1, 2):
+            torch.set_num_threads(n)
+            got[n] = run()
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(got[1][0], got[2][0])
+    for a, b in zip(got[1][1], got[2][1]):
+        assert np.array_equal(a, b)
+    assert torch.equal(got[1][2], got[2][2]) and torch.equal(got[1][3], got[2][3])
+    assert got[1][3].abs().sum() > 0
+
+    results, errors = [[], []], []
+
+    def render_in_thread(i):
+        try:
+            torch.set_num_threads(1)
+            for _ in range(8):     # so that launches of the two threads overlap
+                results[i].append(render_with_weights(g, cam, colors, 1e-3))
+        except BaseException as exc:   # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=render_in_thread, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    for rgb, csr in results[0] + results[1]:
+        assert torch.equal(rgb, got[1][0]) and np.array_equal(csr.val, got[1][1][2])
+
+
 def test_numba_csr_transpose_is_the_same_for_any_number_of_row_blocks():
     from oscd_core.render.numba_backend import _csr_transpose
 

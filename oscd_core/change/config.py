@@ -321,43 +321,26 @@ class BaselineConfig(BaseModel):
     nearest_threshold: float = Field(1.0, description="nearest-reference: changed where C > this")
 
 
-#: the stages of a frame that need only R_ref, in their order (the rest, fusion + mask, needs the state)
-PREPARE_STAGES = ("localise", "render", "cues")
-
-
 class LoopConfig(BaseModel):
     """How the online loop runs its stages (issue 13): pipelined or one frame at a time. The
     results are the same either way (tested, with the same intra-op threads); only the
     throughput differs."""
 
     sequential: bool = Field(False, description="True: one frame at a time (read, localise, render, cues, "
-                             "fusion, mask); False: pipelined, the first stages of the next frames run in worker "
-                             "threads while this frame is fused (they need only R_ref, fixed during a round)")
-    workers: str = Field("localise+render", description="pipelined: the stages each worker thread runs, workers "
-                         "separated by '|', stages by '+', a prefix of localise, render, cues in that order (reading "
-                         "the frames goes with the first); the calling thread runs the other stages, then fusion + "
-                         "mask. 'localise+render' balances two cores (≈ 180 / 190 ms per frame at 320×240); "
-                         "'localise+render+cues' leaves fusion alone; 'localise|render+cues' etc. add workers")
+                             "fusion, mask); False: pipelined, the stages that need only R_ref (localise, render, "
+                             "cues; fixed during a round) of the next frames run while this frame is fused")
+    workers: int = Field(1, ge=0, description="pipelined: worker threads beside the calling thread (and a reader "
+                         "thread that reads the frames). Every thread runs whichever stage of the oldest frame "
+                         "in flight is next, the calling thread between fusing frames, so the work spreads over "
+                         "the cores whatever each stage costs; 1 fills a 2-core machine")
     threads: int = Field(1, ge=0, description="intra-op threads (torch; numba up to NUMBA_NUM_THREADS; OpenCV's "
                          "pool, serial at 1) of every stage of the online loop, sequential or pipelined: each worker "
                          "and the calling thread while the stream runs (0: the process's). 1 suits a 2-core machine: the workers and the "
                          "calling thread fill the cores, more would oversubscribe them (OpenMP's spinning "
                          "barriers). Masks depend on it (torch's reductions split by thread), not on the loop")
-    queue_depth: int = Field(1, ge=1, description="pipelined: frames a worker may hand on ahead of the next "
-                             "stage (the frames in flight, ≈ 28 MB each at 320×240, grow with it)")
-
-    @field_validator("workers")
-    @classmethod
-    def _check_workers(cls, v: str) -> str:
-        names = [n.strip() for w in v.split("|") for n in w.split("+")]
-        if not v.strip() or names != list(PREPARE_STAGES[:len(names)]):
-            raise ValueError(f"loop.workers {v!r}: a prefix of {'+'.join(PREPARE_STAGES)} split by '|', "
-                             "e.g. 'localise+render' or 'localise|render+cues'")
-        return v
-
-    def worker_stages(self) -> list[list[str]]:
-        """The stage names of every worker, in order."""
-        return [[n.strip() for n in w.split("+")] for w in self.workers.split("|")]
+    in_flight: int = Field(3, ge=1, description="pipelined: frames read and not yet fused (≈ 28 MB each at "
+                           "320×240). Three let both threads of a 2-core machine find work while the third "
+                           "waits for its fusion; fewer idle a thread, more only hold memory")
 
 
 class ChangeConfig(BaseModel):

@@ -7,15 +7,14 @@ the sparse blending weights → change cues → n_iter Adam steps of L_SSF (spar
 → the mask m > 0.5. `OnlineDetector.process` does one frame; `detect_online` streams
 any iterable of frames (a folder, a folder being filled, a generator) and yields one
 `FrameResult` per frame as soon as it is computed, pipelined by default (`pipeline`: the
-stages that need only R_ref, `prepare`, run a frame ahead in a worker thread of `commit`,
-fusion + mask; the same results). Unreadable and unlocalised frames are reported in
+stages that need only R_ref, `prepare`, run for the next frames in whichever thread is free
+while `commit`, fusion + mask, runs frame by frame in the calling thread; the same results). Unreadable and unlocalised frames are reported in
 their result, never raised. `refine` adds a fixed number of uniform
 steps over all frames; `detect_offline` optimises all frames jointly.
 """
 
 from __future__ import annotations
 
-import functools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -31,7 +30,7 @@ from ..io import fit_max_side, is_image, read_image
 from ..pose import Localiser, PoseResult
 from ..recon.reference import ReferenceScene
 from ..render import BlendWeights, blend_weights
-from .config import PREPARE_STAGES, ChangeConfig, resolve_config
+from .config import ChangeConfig, resolve_config
 from .cues import ChangeCues, compute_cues, get_dense_features
 from .fusion import fuse_frame, optimise
 from .pipeline import pipelined, with_intra_op_threads
@@ -277,8 +276,9 @@ class OnlineDetector:
     def stream(self, frames: Iterable[Frame], poses: dict[str, Camera] | None = None,
                sequential: bool | None = None) -> Iterator[FrameResult]:
         """`process` over `frames`, one result per frame in order: pipelined (`pipeline`: the
-        next frames are read, localised and rendered (`loop.workers`) in worker threads while
-        this one is fused; the same results) unless `sequential` (default
+        next frames are read, localised, rendered and their cues computed by `loop.workers`
+        worker threads and the calling thread, whichever is free, while this one is fused; the
+        same results) unless `sequential` (default
         `config.loop.sequential`). Every stage runs with `loop.threads` intra-op threads (the
         calling thread too, while the stream runs)."""
         loop = self.config.loop
@@ -286,18 +286,9 @@ class OnlineDetector:
         cam = (lambda f: None) if poses is None else (lambda f: poses.get(f.name))
         if seq:
             return with_intra_op_threads((self.process(f, cam(f)) for f in frames), loop.threads)
-        run = {"localise": lambda f: self.localise_frame(f, cam(f)), "render": self.render_frame,
-               "cues": self.cue_frame}
-        workers = loop.worker_stages()
-        rest = list(PREPARE_STAGES[sum(len(w) for w in workers):])
-
-        def chain(names: list[str]):
-            return lambda x: functools.reduce(lambda acc, n: run[n](acc), names, x)
-
-        stages = [chain(w) for w in workers]
-        tail = chain(rest)
-        return with_intra_op_threads(pipelined(frames, stages, lambda p: self.commit(tail(p)), depth=loop.queue_depth,
-                                               threads=[loop.threads] * len(stages), name="oscd-online"),
+        stages = [lambda f: self.localise_frame(f, cam(f)), self.render_frame, self.cue_frame]
+        return with_intra_op_threads(pipelined(frames, stages, self.commit, workers=loop.workers,
+                                               in_flight=loop.in_flight, threads=loop.threads, name="oscd-online"),
                                      loop.threads)
 
     # -- after the round -----------------------------------------------------------------

@@ -1,22 +1,23 @@
 """The pipelined online loop (issue 13): the stages of a frame that need only R_ref run in
-worker threads ahead of the stage that needs the round's state (METHOD.md §2–§4).
+threads beside the stage that needs the round's state (METHOD.md §2–§4).
 
-`pipelined(source, stages, consume)` reads `source` and runs `stages[i]` in worker thread i,
-each handing its output to the next over a bounded queue (`depth` items), while the calling
-thread runs `consume` on each last-stage output, in source order. The online detector puts
-the read, localisation and render of R_ref in the worker (`loop.workers`; R_ref is fixed
-during a round) and the cues, fusion + mask in `consume` (fusion needs the state of every
-earlier frame), so frame k+1 is prepared while frame k is fused: the results are the
+`pipelined(source, stages, consume)` reads `source` in a reader thread and runs the stages of
+every item, one after the other, in whichever thread is free first (`workers` worker threads
+and the calling thread), the oldest item first, while the calling thread runs `consume` on each
+finished item, in source order. The online detector's stages are the localisation, the render
+of R_ref and the cues (R_ref is fixed during a round), and `consume` is fusion + mask (it needs
+the state of every earlier frame), so the next frames are prepared while frame k is fused and
+the work spreads over the cores whatever each stage costs on the machine: the results are the
 sequential loop's, in the same order.
 An exception raised by the source or a stage comes out of the generator at that item, after
-the results before it; closing the generator early stops the workers.
+the results before it; closing the generator early stops the threads.
 """
 
 from __future__ import annotations
 
 import logging
-import queue
 import threading
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
@@ -30,11 +31,15 @@ _END = object()
 _POLL_S = 0.05
 
 
-class _Raised:
-    """An exception of the source or of a stage, carried to the consumer in item order."""
+class _Slot:
+    """An item read from the source and not yet consumed: its value after `stage` stages, whether
+    a thread is running its next stage, and the exception of the source or of a stage, raised by
+    the consumer at this item."""
 
-    def __init__(self, exc: BaseException):
-        self.exc = exc
+    __slots__ = ("item", "stage", "busy", "exc")
+
+    def __init__(self, item, stage: int = 0, exc: BaseException | None = None):
+        self.item, self.stage, self.busy, self.exc = item, stage, False, exc
 
 
 @contextmanager
@@ -68,82 +73,118 @@ def with_intra_op_threads(results: Iterator, n: int) -> Iterator:
 
 
 def pipelined(source: Iterable, stages: Sequence[Callable[[Any], Any]], consume: Callable[[Any], Any],
-              depth: int = 1, threads: Sequence[int] | None = None, join_timeout_s: float = 30.0,
+              workers: int = 1, in_flight: int = 3, threads: int = 0, join_timeout_s: float = 30.0,
               name: str = "oscd-pipeline") -> Iterator[Any]:
     """Yield `consume(stages[-1](…stages[0](item)))` for every item of `source`, in order.
 
-    Worker thread i runs `stages[i]` (worker 0 also iterates `source`, so a frame is read
-    ahead too); queues between the threads hold at most `depth` items. `threads[i]`: the
-    intra-op threads (torch, and numba through `render`) of worker i, 0 or None to keep the
-    process's; `consume` runs in the calling thread with its settings. When the generator is
-    closed early, or `consume` raises, the workers stop at their next hand-over (a worker
-    blocked inside `source`, e.g. a folder being watched, ends when it yields or ends; the
-    threads are daemons and are joined for at most `join_timeout_s`)."""
+    A reader thread iterates `source`, at most `in_flight` items ahead of the last one consumed.
+    An item's stages run one after the other, each by whichever thread is free first: one of
+    `workers` worker threads, or the calling thread between its `consume` calls; every thread
+    takes the oldest item with a stage to run, and the calling thread consumes the oldest item
+    as soon as its stages are done. So the work of a frame spreads over the threads as their
+    load allows: no layout to tune per machine. `threads`: the intra-op threads (torch, and
+    numba through `render`) of the worker threads, 0 to keep the process's; `consume` and the
+    stages the calling thread takes run with its settings. When the generator is closed early,
+    or `consume` raises, the threads stop at their next hand-over (the reader, when blocked
+    inside `source`, e.g. a folder being watched, ends when it yields or ends; the threads are
+    daemons and are joined for at most `join_timeout_s`)."""
     if not stages:
         raise ValueError("pipelined: at least one stage")
+    last = len(stages)
+    cond = threading.Condition()
     stop = threading.Event()
-    queues = [queue.Queue(maxsize=max(1, int(depth))) for _ in stages]
+    slots: deque[_Slot] = deque()     # read and not yet consumed, in source order
+    read_done = [False]
+    limit = max(1, int(in_flight))
 
-    def put(q: queue.Queue, item) -> bool:
-        while not stop.is_set():
-            try:
-                q.put(item, timeout=_POLL_S)
-                return True
-            except queue.Full:
-                continue
-        return False
+    def take() -> _Slot | None:       # under `cond`: the oldest item with a stage to run
+        for s in slots:
+            if not s.busy and s.stage < last:
+                s.busy = True
+                return s
+        return None
 
-    def get(q: queue.Queue):
-        while not stop.is_set():
-            try:
-                return q.get(timeout=_POLL_S)
-            except queue.Empty:
-                continue
-        return _END
+    def run(s: _Slot) -> None:        # one stage of an item taken by `take`, outside the lock
+        try:
+            item, stage, exc = stages[s.stage](s.item), s.stage + 1, None
+        except BaseException as e:  # noqa: BLE001 - raised by the consumer at this item, in order
+            item, stage, exc = None, last, e
+        with cond:
+            s.item, s.stage, s.exc, s.busy = item, stage, exc, False
+            cond.notify_all()
 
-    def work(i: int) -> None:
-        fn, out = stages[i], queues[i]
+    def read() -> None:
         it = None
         try:
-            n = threads[i] if threads is not None and i < len(threads) else 0
-            if n:
-                torch.set_num_threads(int(n))   # this thread's intra-op pool (numba follows it in `render`)
-            if i == 0:
-                it = iter(source)
-            while not stop.is_set():
-                item = next(it, _END) if i == 0 else get(queues[i - 1])
-                if item is _END or isinstance(item, _Raised):
-                    put(out, item)
+            it = iter(source)
+            while True:
+                with cond:
+                    while len(slots) >= limit and not stop.is_set():
+                        cond.wait(_POLL_S)
+                if stop.is_set():
                     return
-                if not put(out, fn(item)):
-                    return
-        except BaseException as exc:  # noqa: BLE001 - handed to the consumer and raised there, in order
-            put(out, _Raised(exc))
+                item = next(it, _END)    # outside the lock: a source may block
+                with cond:
+                    if item is _END:
+                        return
+                    slots.append(_Slot(item))
+                    cond.notify_all()
+        except BaseException as exc:  # noqa: BLE001 - raised by the consumer after the items before it
+            with cond:
+                slots.append(_Slot(None, stage=last, exc=exc))
         finally:
+            with cond:
+                read_done[0] = True
+                cond.notify_all()
             close = getattr(it, "close", None)
             if close is not None:
                 close()
 
-    workers = [threading.Thread(target=work, args=(i,), name=f"{name}-{i}", daemon=True) for i in range(len(stages))]
-    for w in workers:
-        w.start()
+    def work() -> None:
+        if threads:
+            torch.set_num_threads(int(threads))   # this thread's intra-op pool (numba follows it in `render`)
+        while True:
+            with cond:
+                s = take()
+                while s is None:
+                    if stop.is_set() or (read_done[0] and all(x.stage == last for x in slots)):
+                        return
+                    cond.wait(_POLL_S)
+                    s = take()
+            run(s)
+
+    helpers = [threading.Thread(target=read, name=f"{name}-read", daemon=True)]
+    helpers += [threading.Thread(target=work, name=f"{name}-{i}", daemon=True) for i in range(max(0, int(workers)))]
+    for t in helpers:
+        t.start()
     try:
         while True:
-            try:
-                item = queues[-1].get(timeout=1.0)
-            except queue.Empty:
-                if not workers[-1].is_alive() and queues[-1].empty():
-                    raise RuntimeError(f"pipelined: worker {workers[-1].name} ended without a result") from None
+            with cond:
+                while True:
+                    head = slots[0] if slots else None
+                    if head is not None and head.stage == last and not head.busy:
+                        slots.popleft()
+                        cond.notify_all()
+                        task = None
+                        break
+                    if head is None and read_done[0]:
+                        return
+                    task = take()        # nothing to consume yet: help with a stage
+                    if task is not None:
+                        break
+                    cond.wait(_POLL_S)
+            if task is not None:
+                run(task)
                 continue
-            if item is _END:
-                return
-            if isinstance(item, _Raised):
-                raise item.exc
-            yield consume(item)
+            if head.exc is not None:
+                raise head.exc
+            yield consume(head.item)
     finally:
         stop.set()
-        for w in workers:
-            w.join(join_timeout_s)
-            if w.is_alive():
-                log.warning("pipelined: worker %s still busy after %.0f s (blocked in its source?); left as a "
-                            "daemon thread", w.name, join_timeout_s)
+        with cond:
+            cond.notify_all()
+        for t in helpers:
+            t.join(join_timeout_s)
+            if t.is_alive():
+                log.warning("pipelined: thread %s still busy after %.0f s (blocked in its source?); left as a "
+                            "daemon thread", t.name, join_timeout_s)

@@ -184,16 +184,13 @@ def available_cores(n_threads: int = 2, seconds: float = 0.2) -> float:
     return n_threads * one / (time.perf_counter() - t0)
 
 
-def pipeline_bound_fps(breakdown_ms: Mapping[str, float], workers: list[list[str]], cores: int = 2) -> float:
-    """The pipelined loop's FPS bound on `cores` free cores from a sequential breakdown: the
-    slowest thread (each worker's stages; the calling thread's remaining stages, fusion and
-    mask) or the total work over the cores, whichever is longer (no overheads: a model)."""
-    stage_ms = {"localise": sum(breakdown_ms[k] for k in ("descriptors", "retrieval", "pose")),
-                "render": breakdown_ms["render"], "cues": breakdown_ms["cues"]}
-    done = [n for w in workers for n in w]
-    threads = [sum(stage_ms[n] for n in w) for w in workers]
-    threads.append(sum(stage_ms[n] for n in stage_ms if n not in done) + breakdown_ms["fusion"] + breakdown_ms["mask"])
-    per_frame = max(max(threads), sum(threads) / cores)
+def pipeline_bound_fps(breakdown_ms: Mapping[str, float], workers: int = 1, cores: int = 2) -> float:
+    """The pipelined loop's FPS bound from a sequential breakdown: every stage runs in any of
+    the `workers` + 1 threads but fusion + mask, which run in the calling thread one frame
+    after the other, so a frame takes the longer of its total work over the threads the cores
+    can run at once and its fusion + mask (no overheads: a model)."""
+    total = sum(breakdown_ms[k] for k in ("descriptors", "retrieval", "pose", "render", "cues", "fusion", "mask"))
+    per_frame = max(total / max(1, min(cores, workers + 1)), breakdown_ms["fusion"] + breakdown_ms["mask"])
     return 1e3 / per_frame if per_frame > 0 else float("inf")
 
 
@@ -253,9 +250,9 @@ def compare_loops(ref, index, config: ChangeConfig, frames: list, gt: Mapping[st
     out["masks_identical"] = bool(identical)
     out["repeats"] = max(1, repeats)
     loop = config.loop
-    out["pipelined_bound_fps_2_cores"] = pipeline_bound_fps(out["sequential"]["breakdown_ms"], loop.worker_stages())
+    out["pipelined_bound_fps_2_cores"] = pipeline_bound_fps(out["sequential"]["breakdown_ms"], loop.workers)
     out["settings"] = {"workers": loop.workers, "threads": loop.threads,
-                       "queue_depth": loop.queue_depth, "torch_threads": torch.get_num_threads(),
+                       "in_flight": loop.in_flight, "torch_threads": torch.get_num_threads(),
                        "numba_threads": numba_threads(), "omp_num_threads": os.environ.get("OMP_NUM_THREADS")}
     return kept[0], kept[1], out
 

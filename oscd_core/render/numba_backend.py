@@ -15,11 +15,17 @@ buffers, and `csr_transpose` builds Wᵀ by a counting sort; its frozen geometry
 is projected by a compiled pass too (`project_frozen`, the torch projection's float32 bits). The
 depth order is a radix sort of the depths' float32 bits (the stable sort's permutation). The
 kernels called from Python release the GIL (`nogil`), so a render overlaps other threads' work
-(the pipelined online loop). Tested against the `torch` backend, the brute-force oracle and
+(the pipelined online loop). numba's work-queue threading layer aborts the process when two
+threads launch parallel kernels at once, so a render on one intra-op thread runs serial twins of
+them (the same code compiled without `parallel`), which any number of threads may run at once;
+a render on more threads launches its parallel kernels one at a time (`_launch`). Tested against the `torch` backend, the brute-force oracle and
 float64 finite differences.
 """
 
 from __future__ import annotations
+
+import threading
+import types
 
 import numpy as np
 import torch
@@ -463,6 +469,29 @@ if numba is not None:
         return crow_t, col_t, bits_t.view(np.float32)
 
 
+    def _serial_twin(kernel):
+        """`kernel` compiled without `parallel` (its prange runs as range), under a name of its own
+        so that numba's cache, which keys on the function's name, keeps both versions."""
+        f = kernel.py_func
+        g = types.FunctionType(f.__code__, f.__globals__, f.__name__ + "_serial", f.__defaults__, f.__closure__)
+        g.__qualname__ = f.__qualname__ + "_serial"
+        return njit(cache=True, nogil=True)(g)
+
+    _SERIAL = {k: _serial_twin(k) for k in (_forward, _scatter, _backward, _csr_transpose)}
+
+_PARALLEL_LAUNCH = threading.Lock()
+
+
+def _launch(kernel, *args):
+    """Run a parallel kernel: its serial twin when this thread's numba pool has one thread (any
+    number of threads may do so at once), else the kernel itself, one launch at a time (numba's
+    work-queue layer aborts on concurrent launches from several threads)."""
+    if numba.get_num_threads() <= 1:
+        return _SERIAL[kernel](*args)
+    with _PARALLEL_LAUNCH:
+        return kernel(*args)
+
+
 def _require() -> None:
     if numba is None:
         raise ImportError("the 'numba' rasteriser backend needs the numba package (pip install numba)")
@@ -525,7 +554,7 @@ class _Tiles:
         n_buf = int(self.cap[-1]) if with_weights else 1
         buf_g, buf_w, buf_li = np.empty(n_buf, np.int32), np.empty(n_buf, np.float32), np.empty(n_buf, np.uint8)
         used = np.zeros(len(self.cap) - 1, np.int64)
-        n_pairs = _forward(*self.args(), color, depth, W, H, self.tiles_x, float(max(min_weight, 0.0)), out_color,
+        n_pairs = _launch(_forward, *self.args(), color, depth, W, H, self.tiles_x, float(max(min_weight, 0.0)), out_color,
                            out_alpha, out_depth, counts, t_final, last, visible, with_weights, self.cap, buf_g, buf_w,
                            buf_li, used, float(t_stop), bool(full))
         csr = None
@@ -534,7 +563,7 @@ class _Tiles:
             np.cumsum(counts, out=crow[1:])
             out_g = np.empty(int(crow[-1]), np.int32)
             out_w = np.empty(int(crow[-1]), np.float32)
-            _scatter(self.cap, used, buf_g, buf_w, buf_li, crow, W, self.tiles_x, out_g, out_w)
+            _launch(_scatter, self.cap, used, buf_g, buf_w, buf_li, crow, W, self.tiles_x, out_g, out_w)
             csr = (crow, out_g, out_w)
         return out_color, out_alpha, out_depth, t_final, last, visible, int(n_pairs), csr
 
@@ -559,7 +588,7 @@ class _Composite(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g_color, g_alpha, g_depth, _g_vis, _g_pairs):
         tiles, col, dep, t_final, last = ctx.saved
-        acc = _backward(*tiles.args(), col, dep, tiles.width, tiles.height, tiles.tiles_x, t_final, last,
+        acc = _launch(_backward, *tiles.args(), col, dep, tiles.width, tiles.height, tiles.tiles_x, t_final, last,
                         g_color.detach().to(torch.float64).contiguous().numpy(),
                         g_alpha.detach().to(torch.float64).contiguous().numpy(),
                         g_depth.detach().to(torch.float64).contiguous().numpy(), col.shape[0])
@@ -668,7 +697,7 @@ def csr_transpose(crow: np.ndarray, col: np.ndarray, val: np.ndarray, n_cols: in
     _require()
     if len(col) >= 2 ** 31:
         raise ValueError(f"csr_transpose: {len(col)} entries; at most 2**31 - 1 (int32 cursors)")
-    return _csr_transpose(np.ascontiguousarray(crow, np.int64), np.ascontiguousarray(col, np.int32),
+    return _launch(_csr_transpose, np.ascontiguousarray(crow, np.int64), np.ascontiguousarray(col, np.int32),
                           np.ascontiguousarray(val, np.float32), int(n_cols), max(1, numba.get_num_threads()))
 
 
