@@ -971,7 +971,11 @@ def tiny_sites(tmp_path_factory):
     dis = cached_site(dcfg, 1)
     ref_a = (site / "reference_scene" / "images" / "ref_0000.png").read_bytes()
     assert ref_a == (dis / "reference_scene" / "images" / "ref_0000.png").read_bytes()  # same reference capture
-    tc = TrainConfig.preset("test", iterations=300, max_side=160, holdout_every=0, init_scale=0.5)
+    # 500 iterations (300 until session 31): at 300 the reference blurred the textured objects, and
+    # that blur, not the distractors, made most of the distractor round's flags (refined 2.18 % on
+    # an AVX-512 machine against 1.99 % on CI's, bound 2 %); at 500, 1.71 % there, change round F1
+    # online / refined / pairwise 0.599 / 0.600 / 0.466 (0.569 / 0.569 / 0.430 at 300)
+    tc = TrainConfig.preset("test", iterations=500, max_side=160, holdout_every=0, init_scale=0.5)
     lay = SceneLayout.from_dir(site)
     ref, index = build_reference(lay.reference_images, tmp_path_factory.mktemp("tiny_reference"), lay.reference_model,
                                  train=tc, pose=PoseConfig.preset("cpu"), progress=False)
@@ -1055,8 +1059,9 @@ def test_distractor_only_round_gives_near_empty_online_masks(distractor_round):
     # in the frame's own cue (cue_weight 0.75, chosen on the dev and real suites): 1.86 % here against
     # pairwise 2.53 % (0.73×). Pairwise thresholds the same cue, and C_feat's refit to the images'
     # edges lowered it more (2.83 → 2.53 %) than the fused masks (1.91 → 1.86 %; session 29). The
-    # tiny reference is trained afresh, and its float rounding follows the CPU: session 31's machine
-    # (AVX-512) gave 2.14 % against 2.86 % (0.75×), so the bound leaves room above both
+    # tiny reference is trained afresh, and its float rounding follows the CPU: on session 31's
+    # machine (AVX-512) 2.14 % against 2.86 % (0.75×) at 300 iterations, 1.67 % against 2.16 %
+    # (0.77×) at the fixture's 500, so the bound leaves room above both machines
     online, _, pairwise, fused_only = distractor_round
     assert fused_only < 0.01, fused_only
     assert online < 0.8 * pairwise, (online, pairwise)
