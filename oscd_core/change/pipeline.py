@@ -145,12 +145,13 @@ def pipelined(source: Iterable, stages: Sequence[Callable[[Any], Any]], consume:
             torch.set_num_threads(int(threads))   # this thread's intra-op pool (numba follows it in `render`)
         while True:
             with cond:
-                s = take()
-                while s is None:
+                while True:
                     if stop.is_set() or (read_done[0] and all(x.stage == last for x in slots)):
                         return
-                    cond.wait(_POLL_S)
                     s = take()
+                    if s is not None:
+                        break
+                    cond.wait(_POLL_S)
             run(s)
 
     helpers = [threading.Thread(target=read, name=f"{name}-read", daemon=True)]

@@ -1,6 +1,7 @@
 """usage: tiny_distractors.py OUT.json FLOOR…  or  OUT.json 'section.key=value,…'…
 The tests' tiny site and its distractor-only round (the fixture's set-up), per colour_floor (or per set of
-`cpu` preset overrides, session 27):
+`cpu` preset overrides, session 27); TINY_ITERS: the reference's training iterations (300, the tests' fixture
+until session 31, which made it 500):
 online / refined flagged share of the distractor round and the change round's online / refined F1 / pairwise."""
 import json, sys, numpy as np, torch
 torch.set_num_threads(1)
@@ -20,7 +21,7 @@ from screen import parse
 site = cached_site("tiny", 1); base = get_preset("tiny")
 dcfg = base.model_copy(update={"name": "tiny_indoor_ff_distractors_only", "changes": base.changes.model_copy(update={"n_changes": (0, 0)})})
 dis = cached_site(dcfg, 1)
-tc = TrainConfig.preset("test", iterations=300, max_side=160, holdout_every=0, init_scale=0.5)
+tc = TrainConfig.preset("test", iterations=int(__import__("os").environ.get("TINY_ITERS", 300)), max_side=160, holdout_every=0, init_scale=0.5)
 lay = SceneLayout.from_dir(site)
 ref, index = build_reference(lay.reference_images, Path(sys.argv[1]).with_suffix(".reference"), lay.reference_model, train=tc, pose=PoseConfig.preset("cpu"), progress=False)
 def run(s, cfg):
