@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from typing import Any, Literal, Mapping
 
-from pydantic import BaseModel, Field, field_validator, model_validator
+from pydantic import BaseModel, Field, model_validator
 
 from ..config import apply_overrides, preset_values
 from ..pose import PoseConfig

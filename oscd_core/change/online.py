@@ -8,9 +8,10 @@ the sparse blending weights → change cues → n_iter Adam steps of L_SSF (spar
 any iterable of frames (a folder, a folder being filled, a generator) and yields one
 `FrameResult` per frame as soon as it is computed, pipelined by default (`pipeline`: the
 stages that need only R_ref, `prepare`, run for the next frames in whichever thread is free
-while `commit`, fusion + mask, runs frame by frame in the calling thread; the same results). Unreadable and unlocalised frames are reported in
-their result, never raised. `refine` adds a fixed number of uniform
-steps over all frames; `detect_offline` optimises all frames jointly.
+while `commit`, fusion + mask, runs frame by frame in the calling thread; the same
+results). Unreadable and unlocalised frames are reported in their result, never raised.
+`refine` adds a fixed number of uniform steps over all frames; `detect_offline` optimises
+all frames jointly.
 """
 
 from __future__ import annotations

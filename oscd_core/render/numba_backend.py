@@ -18,8 +18,8 @@ kernels called from Python release the GIL (`nogil`), so a render overlaps other
 (the pipelined online loop). numba's work-queue threading layer aborts the process when two
 threads launch parallel kernels at once, so a render on one intra-op thread runs serial twins of
 them (the same code compiled without `parallel`), which any number of threads may run at once;
-a render on more threads launches its parallel kernels one at a time (`_launch`). Tested against the `torch` backend, the brute-force oracle and
-float64 finite differences.
+a render on more threads launches its parallel kernels one at a time (`_launch`). Tested
+against the `torch` backend, the brute-force oracle and float64 finite differences.
 """
 
 from __future__ import annotations
@@ -554,9 +554,9 @@ class _Tiles:
         n_buf = int(self.cap[-1]) if with_weights else 1
         buf_g, buf_w, buf_li = np.empty(n_buf, np.int32), np.empty(n_buf, np.float32), np.empty(n_buf, np.uint8)
         used = np.zeros(len(self.cap) - 1, np.int64)
-        n_pairs = _launch(_forward, *self.args(), color, depth, W, H, self.tiles_x, float(max(min_weight, 0.0)), out_color,
-                           out_alpha, out_depth, counts, t_final, last, visible, with_weights, self.cap, buf_g, buf_w,
-                           buf_li, used, float(t_stop), bool(full))
+        n_pairs = _launch(_forward, *self.args(), color, depth, W, H, self.tiles_x, float(max(min_weight, 0.0)),
+                          out_color, out_alpha, out_depth, counts, t_final, last, visible, with_weights, self.cap,
+                          buf_g, buf_w, buf_li, used, float(t_stop), bool(full))
         csr = None
         if with_weights:
             crow = np.zeros(P + 1, np.int64)
@@ -588,10 +588,10 @@ class _Composite(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g_color, g_alpha, g_depth, _g_vis, _g_pairs):
         tiles, col, dep, t_final, last = ctx.saved
-        acc = _launch(_backward, *tiles.args(), col, dep, tiles.width, tiles.height, tiles.tiles_x, t_final, last,
-                        g_color.detach().to(torch.float64).contiguous().numpy(),
-                        g_alpha.detach().to(torch.float64).contiguous().numpy(),
-                        g_depth.detach().to(torch.float64).contiguous().numpy(), col.shape[0])
+        acc = _launch(_backward, *tiles.args(), col, dep, tiles.width, tiles.height, tiles.tiles_x, t_final,
+                      last, g_color.detach().to(torch.float64).contiguous().numpy(),
+                      g_alpha.detach().to(torch.float64).contiguous().numpy(),
+                      g_depth.detach().to(torch.float64).contiguous().numpy(), col.shape[0])
         a = torch.from_numpy(acc).to(g_color.dtype)
         C = col.shape[1]
         return a[:, 0:2], a[:, 2:5], a[:, 5], a[:, 6:6 + C], a[:, 6 + C], None, None, None, None
@@ -698,7 +698,7 @@ def csr_transpose(crow: np.ndarray, col: np.ndarray, val: np.ndarray, n_cols: in
     if len(col) >= 2 ** 31:
         raise ValueError(f"csr_transpose: {len(col)} entries; at most 2**31 - 1 (int32 cursors)")
     return _launch(_csr_transpose, np.ascontiguousarray(crow, np.int64), np.ascontiguousarray(col, np.int32),
-                          np.ascontiguousarray(val, np.float32), int(n_cols), max(1, numba.get_num_threads()))
+                   np.ascontiguousarray(val, np.float32), int(n_cols), max(1, numba.get_num_threads()))
 
 
 def blend_weights_numba(gaussians: Gaussians, camera: Camera, min_weight: float = 0.0, near: float = 0.01) -> BlendWeights:
