@@ -1177,7 +1177,7 @@ def test_pipelined_spreads_the_stages_over_the_threads_and_keeps_the_order():
     """`pipelined` on its own: every item's stages run in order and the results come in source
     order, whichever thread ran each stage (stage times drawn at random); the calling thread
     takes stages when it has nothing to consume, so with slow stages and a quick consumer both
-    threads run them; no more than `in_flight` items are read ahead of the last one consumed."""
+    threads run them; no more than `in_flight` items are read beside the one being consumed."""
     rng = np.random.default_rng(0)
     delays = rng.uniform(0.0, 0.01, size=(24, 3))
     ran: dict[int, set[str]] = {0: set(), 1: set(), 2: set()}
@@ -1205,7 +1205,7 @@ def test_pipelined_spreads_the_stages_over_the_threads_and_keeps_the_order():
     assert out == [(i, [0, 1, 2]) for i in range(24)]
     names = set().union(*ran.values())
     assert names == {"test-pipe-0", threading.current_thread().name}
-    assert max(ahead) <= 3
+    assert max(ahead) <= 3 + 1      # counted when read: the one being consumed, and 3 beside it
     assert not [t for t in threading.enumerate() if t.name.startswith("test-pipe")]
 
 

@@ -338,9 +338,9 @@ class LoopConfig(BaseModel):
                          "and the calling thread while the stream runs (0: the process's). 1 suits a 2-core machine: the workers and the "
                          "calling thread fill the cores, more would oversubscribe them (OpenMP's spinning "
                          "barriers). Masks depend on it (torch's reductions split by thread), not on the loop")
-    in_flight: int = Field(3, ge=1, description="pipelined: frames read and not yet fused (≈ 28 MB each at "
-                           "320×240). Three let both threads of a 2-core machine find work while the third "
-                           "waits for its fusion; fewer idle a thread, more only hold memory")
+    in_flight: int = Field(3, ge=1, description="pipelined: frames read and waiting beside the one being fused "
+                           "(≈ 28 MB each at 320×240). A model of two threads on two cores (README, session 31) "
+                           "gives 2 and 3 the same throughput and 1 10–14 % less; more only hold memory")
 
 
 class ChangeConfig(BaseModel):

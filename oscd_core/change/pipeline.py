@@ -77,7 +77,7 @@ def pipelined(source: Iterable, stages: Sequence[Callable[[Any], Any]], consume:
               name: str = "oscd-pipeline") -> Iterator[Any]:
     """Yield `consume(stages[-1](…stages[0](item)))` for every item of `source`, in order.
 
-    A reader thread iterates `source`, at most `in_flight` items ahead of the last one consumed.
+    A reader thread iterates `source`, at most `in_flight` items beside the one being consumed.
     An item's stages run one after the other, each by whichever thread is free first: one of
     `workers` worker threads, or the calling thread between its `consume` calls; every thread
     takes the oldest item with a stage to run, and the calling thread consumes the oldest item

@@ -3,7 +3,8 @@ cues, commit) drawn ±30 % around a profile, 300 frames, FPS over frames 50–30
 - fixed: the layout before session 31, a worker localising and rendering, the calling thread
   computing the cues and committing, one frame handed over (queue depth 1);
 - shared: session 31's `pipelined`, every thread running the oldest frame's next stage, the calling
-  thread committing in order, frames read instantly up to IN_FLIGHT ahead of the last commit.
+  thread committing in order, frames read instantly, at most `in_flight` of them beside the one being
+  committed (`loop.in_flight`).
 usage: loop_model.py [OUT.json]"""
 import heapq
 import json
@@ -33,6 +34,7 @@ def fixed(st, n=300, jit=0.3, seed=0):
 
 
 def shared(st, n=300, jit=0.3, seed=0, in_flight=3):
+    """FPS of the shared scheduler; `in_flight`: frames read beside the one being committed."""
     T = draws(st, n, jit, seed)
     m = len(st) - 1
     nxt, busy, read, committed, done = [0] * n, [False] * n, 0, 0, []
@@ -53,7 +55,7 @@ def shared(st, n=300, jit=0.3, seed=0, in_flight=3):
         for k in range(committed, read):
             if task is None and nxt[k] < m and not busy[k]:
                 task = (k, nxt[k])
-        if task is None and read < n and read - committed < in_flight:
+        if task is None and read < n and read - committed < in_flight + 1:
             read += 1
             task = (read - 1, 0)
         if task is None:
@@ -67,12 +69,12 @@ def shared(st, n=300, jit=0.3, seed=0, in_flight=3):
 
 rows = {}
 for name, st in PROFILES.items():
-    rows[name] = {"stages_ms": st, "fixed": fixed(st), "shared_in_flight_3": shared(st),
-                  "shared_in_flight_2": shared(st, in_flight=2), "bound_2_cores": 2000 / sum(st)}
-print("| profile (localise, render, cues, commit ms) | fixed layout | shared, 3 in flight | shared, 2 in flight | bound |")
-print("|---|---|---|---|---|")
+    rows[name] = {"stages_ms": st, "fixed": fixed(st), **{f"shared_in_flight_{k}": shared(st, in_flight=k) for k in (3, 2, 1)},
+                  "bound_2_cores": 2000 / sum(st)}
+print("| profile (localise, render, cues, commit ms) | fixed layout | shared, in flight 3 / 2 / 1 | bound |")
+print("|---|---|---|---|")
 for name, r in rows.items():
-    print(f"| {name} {r['stages_ms']} | {r['fixed']:.2f} | {r['shared_in_flight_3']:.2f} | "
-          f"{r['shared_in_flight_2']:.2f} | {r['bound_2_cores']:.2f} |")
+    print(f"| {name} {r['stages_ms']} | {r['fixed']:.2f} | {r['shared_in_flight_3']:.2f} / "
+          f"{r['shared_in_flight_2']:.2f} / {r['shared_in_flight_1']:.2f} | {r['bound_2_cores']:.2f} |")
 if len(sys.argv) > 1:
     open(sys.argv[1], "w").write(json.dumps(rows, indent=1))
