@@ -107,7 +107,11 @@ class PreparedFrame:
 class FrameLocaliser(Protocol):
     """A localiser plug-in: the pose of one frame from its image and intrinsics. Its result
     has `ok`, `camera` (with the pose), `reason`, `inliers` and `timings_ms` (the
-    `descriptors`, `retrieval`, `pose` modules), as `oscd_core.pose.PoseResult`."""
+    `descriptors`, `retrieval`, `pose` modules), as `oscd_core.pose.PoseResult`. In the
+    pipelined loop with workers (`loop.workers` ≥ 1) it may localise two frames at once, in
+    two threads, the later one first: a plug-in that keeps state from frame to frame (a
+    tracker) needs `loop.workers=0` (every stage in the calling thread, in frame order) or
+    `loop.sequential`."""
 
     def localise(self, image: np.ndarray, camera: Camera) -> PoseResult: ...
 
