@@ -35,6 +35,18 @@ def scene_setup(scene: Path) -> dict:
     return {"cfg": cfg, "ref": ref, "index": index, "gt": gt, "poses": poses, "frames": frames}
 
 
+def frame_and_render(su: dict, i: int = 10):
+    """Frame i of a `scene_setup` and the reference rendered at its GT pose, at the frame's size
+    (H×W×3 numpy in [0, 1]): the input of the cue-cost scripts."""
+    from oscd_core.render import rasterize
+
+    f = su["frames"][i]
+    cam = su["poses"][Path(f.name).stem]
+    with torch.no_grad():
+        ren = rasterize(su["ref"].gaussians, cam.resized(f.image.shape[1], f.image.shape[0])).color.clamp(0, 1).numpy()
+    return f, ren
+
+
 def render_setup(scene: Path):
     """(detector, its `cpu` preset, the inference GT cameras at 320×240) of a dev scene."""
     s = scene_setup(scene)

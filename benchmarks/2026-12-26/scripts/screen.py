@@ -23,16 +23,30 @@ def parse(text):
     return {k: value(v) for k, v in (kv.split("=") for kv in text.split(",") if kv)}
 
 
-def main():
-    out, tag = Path(sys.argv[1]), sys.argv[2]
+def each_round(out, tag, scenes):
+    """The resumable per-scene loop of a screen: for every scene not yet in OUT, its `scene_setup` with
+    the `cpu` preset + the overrides of `tag` and one online round on GT poses. Yields (rows, key, su,
+    detector, online masks); the caller sets rows[key] and calls `save`."""
     rows = json.loads(out.read_text()) if out.exists() else {}
-    for scene in map(Path, sys.argv[3:]):
+    for scene in map(Path, scenes):
         key = f"{tag}|{scene.name}"
         if key in rows:
             continue
         su = scene_setup(scene)
         su["cfg"] = ChangeConfig.preset("cpu", parse(tag))
         det, on = online_round(su)
+        yield rows, key, su, det, on
+
+
+def save(out, rows, key):
+    """Print one row and write every row to OUT."""
+    print(key, " ".join(f"{k} {v:.4f}" for k, v in rows[key].items()), flush=True)
+    out.write_text(json.dumps(rows, indent=1))
+
+
+def main():
+    out, tag = Path(sys.argv[1]), sys.argv[2]
+    for rows, key, su, det, on in each_round(out, tag, sys.argv[3:]):
         pw = {v.name: (v.cue.reshape(v.height, v.width) > su["cfg"].baselines.pairwise_threshold).numpy()
               for v in det.state.views}
         ref = refine(det.state, progress=None)
@@ -40,8 +54,7 @@ def main():
         rows[key] = {"pairwise": scores(pw, gt)["f1"], "online": scores(on, gt)["f1"], "refined": scores(ref, gt)["f1"],
                      "flagged_online": float(np.mean([m.mean() for m in on.values()])),
                      "flagged_refined": float(np.mean([m.mean() for m in ref.values()]))}
-        print(key, " ".join(f"{k} {v:.4f}" for k, v in rows[key].items()), flush=True)
-        out.write_text(json.dumps(rows, indent=1))
+        save(out, rows, key)
 
 
 if __name__ == "__main__":

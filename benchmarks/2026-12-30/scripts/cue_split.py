@@ -5,17 +5,12 @@ usage: cue_split.py SCENE OUT.json [REPEATS]"""
 import json, statistics, sys, time
 from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "2026-12-23c" / "scripts"))
-import torch
-from common import scene_setup
+from common import frame_and_render, scene_setup
 from oscd_core.change.cues import compute_cues, get_dense_features
-from oscd_core.render import rasterize
 
 scene, out, repeats = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3]) if len(sys.argv) > 3 else 30
 su = scene_setup(scene)
-f = su["frames"][10]
-cam = su["poses"][Path(f.name).stem]
-with torch.no_grad():
-    ren = rasterize(su["ref"].gaussians, cam.resized(f.image.shape[1], f.image.shape[0])).color.clamp(0, 1).numpy()
+f, ren = frame_and_render(su)
 base = su["cfg"].cues
 variants = {"default": base, "no colour cue": base.model_copy(update={"colour_floor": 0.0}),
             "no refit": base.model_copy(update={"feature_guide_radius": 0}),

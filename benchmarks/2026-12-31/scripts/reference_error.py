@@ -29,7 +29,6 @@ def ref_error(det, ref):
 ALPHAS = [float(a) for a in os.environ.get("ALPHA", "0,1").split(",")]
 
 def patch(det, e, alpha):
-    orig = det.cue_frame.__func__ if hasattr(det.cue_frame, "__func__") else None
     def cue_frame(p, _det=det):
         p = ON.OnlineDetector.cue_frame(_det, p)
         if p.result is None and alpha > 0:
