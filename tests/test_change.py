@@ -928,6 +928,18 @@ def test_frames_from_folder_being_filled(tmp_path):
     assert isinstance(got[3], UnreadableFrame) and got[3].image is None
 
 
+def test_frames_from_folder_only_some_frames(tmp_path):
+    """`only`: the named frames, in name order; a watched folder ends when they are in."""
+    cam = Camera(50.0, 50.0, 16.0, 12.0, 32, 24)
+    img = (np.random.default_rng(0).random((24, 32, 3)) * 255).astype(np.uint8)
+    for i in range(5):
+        cv2.imwrite(str(tmp_path / f"f{i}.png"), img)
+    assert [f.name for f in frames_from_folder(tmp_path, cam, only={"f3", "f1"})] == ["f1", "f3"]
+    (tmp_path / "DONE").touch()
+    got = list(frames_from_folder(tmp_path, cam, watch=True, timeout=5, poll_s=0.05, only=["f4"]))
+    assert [f.name for f in got] == ["f4"]
+
+
 def test_unreadable_and_unlocalised_frames_are_reported_not_fatal(wall_state):
     g, cams, _ = wall_state
 

@@ -121,7 +121,9 @@ def _bench_long(json_path: Path, scenes: list[Path], cache: Path, cfg: ChangeCon
         typer.echo(f"{sc.name}: {s['frames']} frames F1 online {s['online']['f1']:.3f} refined "
                    f"{s['refined']['f1']:.3f} | {lg['frames']} frames F1 online {lg['online']['f1']:.3f} refined "
                    f"{lg['refined']['f1']:.3f}; FPS first {lg['fps_first']:.2f} last {lg['fps_last']:.2f} "
-                   f"({r['fps_last_over_first']:.2f}x; window means {r['fps_last_over_first_mean']:.2f}x); "
+                   f"({r['fps_last_over_first']:.2f}x; window means {r['fps_last_over_first_mean']:.2f}x; "
+                   f"the windows as rounds of their own {r['fps_view_ratio']:.2f}x, so the round's length "
+                   f"{r['fps_growth']:.2f}x); "
                    f"peak RSS {r['peak_rss_bytes'] / 1e9:.2f} GB; "
                    f"{lg['memory']['bytes_per_view'] / 1e6:.1f} MB per view, "
                    f"{lg['memory']['hot_views']} in RAM, {lg['memory']['spilled_bytes'] / 1e9:.1f} GB spilled")

@@ -20,7 +20,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Iterator, Literal, Protocol
+from typing import Collection, Iterable, Iterator, Literal, Protocol
 
 import numpy as np
 import torch
@@ -392,13 +392,14 @@ class UnreadableFrame:
 
 
 def frames_from_folder(path: str | Path, camera: Camera | dict[str, Camera], watch: bool = False,
-                       stop_marker: str = "DONE", timeout: float | None = 60.0, poll_s: float = 0.2
-                       ) -> Iterator[Frame | UnreadableFrame]:
+                       stop_marker: str = "DONE", timeout: float | None = 60.0, poll_s: float = 0.2,
+                       only: Collection[str] | None = None) -> Iterator[Frame | UnreadableFrame]:
     """Frames of the images in a folder, in name order, with intrinsics `camera` (one for
     all, or by image stem). With `watch`, keep waiting for new images (a folder being
     filled) until the file `stop_marker` appears in it, or no new image arrived for
     `timeout` seconds (None: forever). A file is read once its size is stable. Images
-    that cannot be read come as `UnreadableFrame`."""
+    that cannot be read come as `UnreadableFrame`. `only`: just the images with these
+    stems (the others are not read)."""
     from ..errors import InputError
 
     folder = Path(path)
@@ -419,7 +420,7 @@ def frames_from_folder(path: str | Path, camera: Camera | dict[str, Camera], wat
         ready = []
         if folder.is_dir():
             for p in sorted(folder.iterdir()):
-                if p.name in seen or not is_image(p):
+                if p.name in seen or not is_image(p) or (only is not None and p.stem not in only):
                     continue
                 if watch:
                     size = p.stat().st_size
@@ -444,7 +445,8 @@ def frames_from_folder(path: str | Path, camera: Camera | dict[str, Camera], wat
             return
         if (folder / stop_marker).exists() and not ready:
             # one last look for images that were still being written
-            pending = [p for p in folder.iterdir() if is_image(p) and p.name not in seen]
+            pending = [p for p in folder.iterdir() if is_image(p) and p.name not in seen
+                       and (only is None or p.stem in only)]
             if not pending:
                 return
         if timeout is not None and time.monotonic() - last_new > timeout:

@@ -452,12 +452,40 @@ def _run_round(det: OnlineDetector, frames, every: int = 10) -> tuple[list[Frame
     return results, secs, rss
 
 
+def fresh_window_fps(ref, index, config: ChangeConfig, site: Path, windows: dict[str, list[str]],
+                     repeats: int = 2) -> dict[str, float]:
+    """FPS of each window's frames (by name) run as a round of their own (a fresh detector:
+    nothing before them in the round), windows alternated `repeats` times so that a shared
+    machine's drift falls on all alike: per window 1 / the median seconds per frame over
+    all runs. The long round's window FPS over this one is what the round's length costs,
+    whatever the window's views cost to render and fuse."""
+    lay = SceneLayout.from_dir(site, use_gt_poses=True)
+    intr = inference_camera(lay, ref.cameras)
+    cam0 = next(iter(ref.cameras.values()))
+    secs: dict[str, list[float]] = {k: [] for k in windows}
+    for _ in range(repeats):
+        for key, names in windows.items():
+            det = OnlineDetector(ref, index, config)
+            det.warm_up(cam0.resized(intr.width, intr.height) if not isinstance(intr, dict) else cam0)
+            _, s, _ = _run_round(det, frames_from_folder(lay.inference_images, intr, only=set(names)))
+            secs[key] += s
+            del det
+    return {k: 1.0 / float(np.median(v)) for k, v in secs.items()}
+
+
 def bench_long(scene: str | Path, cache: str | Path, config: ChangeConfig, train: TrainConfig, n: int,
                refine_steps: int | None = None, window: int = 100) -> dict:
     """`oscd bench detect --long N` (issue 13): the scene's 25-frame round, then a round of
     `n` frames along the same path with the same changes (synthetic tool, `long_site`),
     with the same reference and detector settings: peak RSS, FPS over the first and last
-    `window` frames, F1 online and refined, vs the short round's figures."""
+    `window` frames, F1 online and refined, vs the short round's figures.
+
+    The first and last windows see different parts of the path (a 360° site's far side, a
+    lower pass), whose views cost differently to render and fuse, so the last/first ratio
+    mixes what the views cost with what the round's length costs. The control separates
+    them: both windows' frames run again as rounds of their own (`fresh_window_fps`); the
+    ratio of those is the views' share (`fps_view_ratio`), and the long round's ratio over it
+    the length's (`fps_growth`: 1 when the loop does not slow as the round grows)."""
     scene = Path(scene)
     long_path = long_site(scene, n, cache)
     layout = SceneLayout.from_dir(scene, use_gt_poses=True)
@@ -496,14 +524,22 @@ def bench_long(scene: str | Path, cache: str | Path, config: ChangeConfig, train
         row["online"] = scores(online, gt)
         row["refined"] = scores(refined, gt)
         out[key] = row
+        if key == "long":
+            names = [r.name for r in results]
+            windows = {"first": names[:w], "last": names[-w:]}
         del det, results, online, refined, gt
     s, lg = out["short"], out["long"]
     out["peak_rss_bytes"] = peak_rss_bytes()
     out["fps_last_over_first"] = lg["fps_last"] / lg["fps_first"]
     out["fps_last_over_first_mean"] = lg["fps_last_mean"] / lg["fps_first_mean"]
+    fresh = fresh_window_fps(ref, index, config, long_path, windows)
+    out["fps_fresh_windows"] = fresh
+    out["fps_view_ratio"] = fresh["last"] / fresh["first"]
+    out["fps_growth"] = out["fps_last_over_first"] / out["fps_view_ratio"]
     out["f1_delta"] = {k: lg[k]["f1"] - s[k]["f1"] for k in ("online", "refined")}
     out["targets"] = {"peak_rss_le_3GB": out["peak_rss_bytes"] <= 3e9,
                       "fps_last_ge_0.9_first": out["fps_last_over_first"] >= 0.9,
+                      "fps_growth_ge_0.9": out["fps_growth"] >= 0.9,
                       "f1_within_0.02": all(abs(v) <= 0.02 for v in out["f1_delta"].values())}
     return out
 
