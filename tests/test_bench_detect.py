@@ -93,7 +93,8 @@ def test_bench_detect_long_round(tmp_path, bench_cache):
     assert lg["fps_first"] > 0 and lg["fps_last"] > 0 and r["peak_rss_bytes"] > 0
     # the control: both windows again as rounds of their own
     assert set(r["fps_fresh_windows"]) == {"first", "last"} and min(r["fps_fresh_windows"].values()) > 0
-    assert r["fps_growth"] == pytest.approx(r["fps_last_over_first"] / r["fps_view_ratio"])
+    assert lg["clock_ms_first"] > 0 and lg["clock_ms_last"] > 0
+    assert r["fps_growth"] == pytest.approx(r["fps_last_over_first"] * r["clock_last_over_first"] / r["fps_view_ratio"])
     assert lg["memory"]["hot_views"] <= 2 and lg["memory"]["spilled_bytes"] > 0
     assert lg["memory"]["bytes_per_view"] > 0 and set(lg["breakdown_ms"]) == MODULES
     assert all(_scores_ok(lg[k]) and _scores_ok(r["short"][k]) for k in ("online", "refined"))

@@ -24,6 +24,7 @@ from oscd_core.eval.detect import bench_document, bench_long, bench_scene, bench
 log = logging.getLogger(__name__)
 
 SET_HELP = "change-detection setting SECTION.KEY=VALUE (repeatable), e.g. cues.pixel_cue=l1_dssim, fusion.n_iter=8"
+SUITE_HELP = "synthetic suite: 'dev' (the defaults were chosen on it) or 'test' (held-out seeds of the same kinds)"
 
 
 def change_config(preset: str, sets: list[str] | None) -> ChangeConfig:
@@ -35,12 +36,10 @@ def suite_scenes(scene: list[Path] | None, suite: str, limit: int | None) -> lis
     """The scenes of a bench: the `--scene` folders, else the suite's (the first `limit`)."""
     if scene:
         scenes = list(scene)
-    elif suite == "dev":
-        from oscd_core.synthetic import dev_suite
-
-        scenes = [Path(p) for p in dev_suite()]
     else:
-        raise InputError(f"unknown suite {suite!r}; use 'dev' or --scene")
+        from oscd_core.synthetic import suite_sites
+
+        scenes = [Path(p) for p in suite_sites(suite)]
     return scenes[:limit] if limit else scenes
 
 
@@ -122,8 +121,8 @@ def _bench_long(json_path: Path, scenes: list[Path], cache: Path, cfg: ChangeCon
                    f"{s['refined']['f1']:.3f} | {lg['frames']} frames F1 online {lg['online']['f1']:.3f} refined "
                    f"{lg['refined']['f1']:.3f}; FPS first {lg['fps_first']:.2f} last {lg['fps_last']:.2f} "
                    f"({r['fps_last_over_first']:.2f}x; window means {r['fps_last_over_first_mean']:.2f}x; "
-                   f"the windows as rounds of their own {r['fps_view_ratio']:.2f}x, so the round's length "
-                   f"{r['fps_growth']:.2f}x); "
+                   f"the windows as rounds of their own {r['fps_view_ratio']:.2f}x, the machine's clock "
+                   f"{1 / r['clock_last_over_first']:.2f}x, so the round's length {r['fps_growth']:.2f}x); "
                    f"peak RSS {r['peak_rss_bytes'] / 1e9:.2f} GB; "
                    f"{lg['memory']['bytes_per_view'] / 1e6:.1f} MB per view, "
                    f"{lg['memory']['hot_views']} in RAM, {lg['memory']['spilled_bytes'] / 1e9:.1f} GB spilled")
@@ -162,7 +161,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     @bench_app.command("detect")
     def bench_detect(
         json_path: Path = typer.Option(..., "--json", help="where to write the results"),
-        suite: str = typer.Option("dev", "--suite", help="synthetic suite ('dev')"),
+        suite: str = typer.Option("dev", "--suite", help=SUITE_HELP),
         scene: Optional[list[Path]] = typer.Option(None, "--scene", help="scene folder(s) instead of the suite"),
         limit: Optional[int] = typer.Option(None, "--limit", help="only the first N scenes of the suite"),
         preset: str = typer.Option("cpu", "--preset", help="change-detection preset: cpu, gpu or paper"),

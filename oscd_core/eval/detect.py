@@ -480,12 +480,13 @@ def bench_long(scene: str | Path, cache: str | Path, config: ChangeConfig, train
     with the same reference and detector settings: peak RSS, FPS over the first and last
     `window` frames, F1 online and refined, vs the short round's figures.
 
-    The first and last windows see different parts of the path (a 360° site's far side, a
-    lower pass), whose views cost differently to render and fuse, so the last/first ratio
-    mixes what the views cost with what the round's length costs. The control separates
-    them: both windows' frames run again as rounds of their own (`fresh_window_fps`); the
-    ratio of those is the views' share (`fps_view_ratio`), and the long round's ratio over it
-    the length's (`fps_growth`: 1 when the loop does not slow as the round grows)."""
+    The last/first FPS ratio mixes three things: what the round's length costs, what the
+    two windows' views cost (they see different parts of the path), and how fast the shared
+    machine ran at the two times. The views' share comes from a control, both windows' frames
+    again as rounds of their own, alternated (`fresh_window_fps`: `fps_view_ratio`); the
+    machine's from a clock, XFeat's pass, whose work per frame does not depend on the round
+    (`clock_last_over_first`, its median ms in the last window over the first). `fps_growth`
+    is the ratio with both taken out: 1 when the loop does not slow as the round grows."""
     scene = Path(scene)
     long_path = long_site(scene, n, cache)
     layout = SceneLayout.from_dir(scene, use_gt_poses=True)
@@ -513,7 +514,12 @@ def bench_long(scene: str | Path, cache: str | Path, config: ChangeConfig, train
                                "fps_last": 1.0 / float(np.median(secs[-w:])),
                                "fps_first_mean": w / sum(secs[:w]), "fps_last_mean": w / sum(secs[-w:]),
                                "breakdown_ms": timing_summary([r.timings_ms for r in ok], MODULES),
+                               "breakdown_ms_first": timing_summary([r.timings_ms for r in ok[:w]], MODULES),
                                "breakdown_ms_last": timing_summary([r.timings_ms for r in ok[-w:]], MODULES),
+                               # the machine's clock: XFeat's pass over a frame of fixed size does the
+                               # same work whatever the round holds (median ms per window)
+                               "clock_ms_first": float(np.median([r.timings_ms["descriptors"] for r in ok[:w]])),
+                               "clock_ms_last": float(np.median([r.timings_ms["descriptors"] for r in ok[-w:]])),
                                "rss_after_warm_up_bytes": rss0, "rss_max_sampled_bytes": max(rss or [0])}
         row["memory"] = memory_figures(det)
         t0 = time.perf_counter()
@@ -535,7 +541,10 @@ def bench_long(scene: str | Path, cache: str | Path, config: ChangeConfig, train
     fresh = fresh_window_fps(ref, index, config, long_path, windows)
     out["fps_fresh_windows"] = fresh
     out["fps_view_ratio"] = fresh["last"] / fresh["first"]
-    out["fps_growth"] = out["fps_last_over_first"] / out["fps_view_ratio"]
+    # the machine's speed moves by ±25 % within one round here: the last window's FPS as at the
+    # first window's clock, over what the last window's views cost in a round of their own
+    out["clock_last_over_first"] = lg["clock_ms_last"] / lg["clock_ms_first"]
+    out["fps_growth"] = out["fps_last_over_first"] * out["clock_last_over_first"] / out["fps_view_ratio"]
     out["f1_delta"] = {k: lg[k]["f1"] - s[k]["f1"] for k in ("online", "refined")}
     out["targets"] = {"peak_rss_le_3GB": out["peak_rss_bytes"] <= 3e9,
                       "fps_last_ge_0.9_first": out["fps_last_over_first"] >= 0.9,
