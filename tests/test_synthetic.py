@@ -265,3 +265,14 @@ def test_cached_site_reuses_and_regenerates_on_version_change(tmp_path):
     manifest.write_text(json.dumps(m))
     cached_site(cfg, 2, cache_dir=tmp_path)
     assert load_manifest(site)["generator_version"] != "0.0-old"
+
+
+def test_held_out_suite_has_the_dev_kinds_and_other_seeds():
+    """`test`: the dev suite's kinds, none of its sites; an unknown suite is one clear error."""
+    from oscd_core.synthetic import DEV_SUITE, SUITES, TEST_SUITE, suite_sites
+
+    assert SUITES["dev"] == DEV_SUITE and SUITES["test"] == TEST_SUITE
+    assert sorted(p for p, _ in TEST_SUITE) == sorted(p for p, _ in DEV_SUITE)
+    assert not {s for _, s in TEST_SUITE} & {s for _, s in DEV_SUITE}
+    with pytest.raises(InputError, match="unknown suite 'nope'.*'dev', 'test'"):
+        suite_sites("nope")

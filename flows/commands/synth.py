@@ -2,7 +2,8 @@
 inject changes into a real capture (`--inject REAL_DIR`, issue 12).
 
 Thin CLI over `oscd_core.synthetic.generate_site` and `oscd_core.synthetic.inject_site`;
-`--suite dev` fills the cache with the six scenes of the `dev` benchmark suite instead.
+`--suite dev` fills the cache with the six scenes of the `dev` benchmark suite instead (`--suite test`:
+six held-out scenes of the same kinds).
 """
 
 from __future__ import annotations
@@ -22,7 +23,8 @@ def synth(
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="output folder (replaced if an earlier site)"),
     rounds: int = typer.Option(1, "--rounds", "-r", help="successive inspection rounds"),
     preview: bool = typer.Option(False, "--preview", help="also write <out>/preview.png (contact sheet)"),
-    suite: Optional[str] = typer.Option(None, "--suite", help="generate/cache a named suite instead (dev)"),
+    suite: Optional[str] = typer.Option(None, "--suite", help="generate/cache a named suite instead: dev, or "
+                                         "test (held-out seeds)"),
     list_presets: bool = typer.Option(False, "--list", help="list the presets and exit"),
     inject: Optional[Path] = typer.Option(None, "--inject", help="real capture (images/ + COLMAP model) to inject "
                                           "3D-consistent changes into instead of a synthetic site"),
@@ -42,7 +44,7 @@ def synth(
 ) -> None:
     """Generate a synthetic site: reference + inference captures, GT poses, depth, change masks."""
     from oscd_core.errors import InputError
-    from oscd_core.synthetic import PRESETS, dev_suite, generate_site, preset_names
+    from oscd_core.synthetic import PRESETS, generate_site, preset_names, suite_sites
 
     if list_presets:
         for name in preset_names():
@@ -52,9 +54,7 @@ def synth(
             typer.echo(f"{name:20s} {desc}")
         return
     if suite is not None:
-        if suite != "dev":
-            raise InputError(f"unknown suite {suite!r}; the only suite is 'dev'")
-        for path in dev_suite():
+        for path in suite_sites(suite):
             typer.echo(str(path))
         return
     if out is None:

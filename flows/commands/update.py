@@ -19,6 +19,7 @@ from typing import Optional
 
 import typer
 
+from flows.commands.detect import SUITE_HELP, suite_scenes
 from oscd_core.config import apply_overrides, parse_assignments
 from oscd_core.errors import InputError
 
@@ -87,7 +88,7 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     @bench_app.command("update")
     def bench_update(
         json_path: Path = typer.Option(..., "--json", help="where to write the results"),
-        suite: str = typer.Option("dev", "--suite", help="synthetic suite ('dev')"),
+        suite: str = typer.Option("dev", "--suite", help=SUITE_HELP),
         scene: Optional[list[Path]] = typer.Option(None, "--scene", help="scene folder(s) instead of the suite"),
         limit: Optional[int] = typer.Option(None, "--limit", help="only the first N scenes of the suite"),
         cache: Path = typer.Option(Path("out/bench_detect_cache"), "--cache",
@@ -106,7 +107,6 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
                                                          "(repeatable): method 'variant'"),
     ) -> None:
         """Reference / from scratch / paper rules / ours on held-out frames: table + JSON."""
-        from flows.commands.detect import suite_scenes
         from oscd_core.eval.update import benchmark_update_scene, mean_update_scores
         from oscd_core.update import UpdateConfig
 

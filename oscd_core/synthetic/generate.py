@@ -4,7 +4,8 @@
 inspection capture per round, with ground-truth poses (COLMAP text), per-view depth,
 change masks and a manifest, in the PASLCD-online layout of ARCHITECTURE.md
 (see design.md for the exact layout). `dev_suite()` returns the six cached scenes of
-the `dev` benchmark suite. Same preset + seed → byte-identical files.
+the `dev` benchmark suite, `suite_sites("test")` six held-out ones of the same kinds.
+Same preset + seed → byte-identical files.
 """
 
 from __future__ import annotations
@@ -45,6 +46,13 @@ DEV_SUITE: tuple[tuple[str, int], ...] = (
     ("bench_indoor_ff", 11), ("bench_indoor_ff", 12), ("bench_indoor_360", 13),
     ("bench_outdoor_ff", 14), ("bench_outdoor_360", 15), ("bench_outdoor_360", 16),
 )
+#: held-out scenes: the dev suite's six kinds with seeds no default was ever chosen on, so that a
+#: bench on them says whether what was tuned on `dev` holds on scenes it never saw
+TEST_SUITE: tuple[tuple[str, int], ...] = (
+    ("bench_indoor_ff", 21), ("bench_indoor_ff", 22), ("bench_indoor_360", 23),
+    ("bench_outdoor_ff", 24), ("bench_outdoor_360", 25), ("bench_outdoor_360", 26),
+)
+SUITES: dict[str, tuple[tuple[str, int], ...]] = {"dev": DEV_SUITE, "test": TEST_SUITE}
 
 
 def _png(path: Path, rgb_or_gray: np.ndarray) -> None:
@@ -306,10 +314,18 @@ def cached_site(preset: str | SynthConfig, seed: int, rounds: int = 1, cache_dir
     return path
 
 
+def suite_sites(name: str, cache_dir: Path | None = None) -> list[Path]:
+    """The scenes of a named suite (`SUITES`: 'dev', the held-out 'test'), generated on
+    demand and cached under `cache_dir` (default `$OSCD_CACHE/synthetic` or
+    `~/.cache/oscd/synthetic`)."""
+    if name not in SUITES:
+        raise InputError(f"unknown suite {name!r}; use one of {', '.join(map(repr, SUITES))}")
+    return [cached_site(p, s, 1, cache_dir) for p, s in SUITES[name]]
+
+
 def dev_suite(cache_dir: Path | None = None) -> list[Path]:
-    """The six scenes of the `dev` suite (see DEV_SUITE), generated on demand and cached
-    under `cache_dir` (default `$OSCD_CACHE/synthetic` or `~/.cache/oscd/synthetic`)."""
-    return [cached_site(p, s, 1, cache_dir) for p, s in DEV_SUITE]
+    """The six scenes of the `dev` suite (see DEV_SUITE)."""
+    return suite_sites("dev", cache_dir)
 
 
 def write_preview(site: str | Path, manifest: dict | None = None, n: int = 6) -> Path:
