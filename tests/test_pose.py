@@ -282,6 +282,30 @@ def test_column_argmax_is_torchs_first_maximum_ties_included():
         assert torch.equal(column_argmax(t), t.argmax(dim=0))
 
 
+def test_a_frame_too_few_references_cannot_localise_gets_a_second_try_with_more(room):
+    """`retry_top_n`: a frame whose PnP from top_n references falls short of min_inliers is tried
+    with more; a frame that localises at once is untouched by the option."""
+    i = room["qry"][0]
+    image, cam = room["images"][i], room["cams"][i]
+
+    def run(**over):
+        return Localiser(room["index"], room["config"].model_copy(update=over)).localise(image, cam)
+
+    one, four = run(top_n=1, shortlist=1, retry_top_n=0), run(top_n=4, shortlist=6, retry_top_n=0)
+    assert four.inliers > one.inliers + 2
+    bar = (one.inliers + four.inliers) // 2          # one reference is too few, four are enough
+    alone = run(top_n=1, shortlist=1, retry_top_n=0, min_inliers=bar)
+    assert alone.status == "unlocalised" and len(alone.retrieved) == 1
+    again = run(top_n=1, shortlist=1, retry_top_n=4, retry_shortlist=6, min_inliers=bar)
+    assert again.ok and len(again.retrieved) == 4 and again.inliers >= bar
+    rot, dc = pose_errors(again.camera, cam)
+    assert rot < 0.5 and dc < 0.03
+    # localised at the first try: the same pose, bit for bit, with or without the second try
+    a, b = run(retry_top_n=0), run(retry_top_n=6, retry_shortlist=8)
+    assert a.ok and np.array_equal(a.camera.R, b.camera.R) and np.array_equal(a.camera.t, b.camera.t)
+    assert a.retrieved == b.retrieved
+
+
 def test_different_place_is_unlocalised_not_raised(room):
     rng = np.random.default_rng(99)
     other = [_texture(rng) for _ in range(6)]
