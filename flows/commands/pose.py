@@ -11,7 +11,7 @@ from typing import Optional
 import typer
 
 from oscd_core.errors import InputError
-from oscd_core.eval.pose import bench_dataset, dev_suite_datasets, lund_door_dataset, scene_dataset
+from oscd_core.eval.pose import bench_dataset, lund_door_dataset, scene_dataset, suite_datasets
 
 
 def _fmt(v, spec):
@@ -33,7 +33,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
     @bench_app.command("pose")
     def bench_pose(
         json_path: Path = typer.Option(..., "--json", help="where to write {'datasets': [...]}"),
-        suite: Optional[str] = typer.Option(None, "--suite", help="synthetic suite to run ('dev')"),
+        suite: Optional[str] = typer.Option(None, "--suite", help="synthetic suite to run: 'dev', or 'test' "
+                                             "(held-out seeds)"),
         real: Optional[Path] = typer.Option(None, "--real", help="lund_door folder (real photos + GT)"),
         scene: Optional[list[Path]] = typer.Option(None, "--scene",
                                                    help="extra PASLCD-layout scene with sparse_gt/ (repeatable)"),
@@ -50,8 +51,10 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
             torch.set_num_threads(threads)
         if suite is None and real is None and not scene:
             raise InputError("nothing to run: give --suite dev, --real DIR and/or --scene DIR")
-        if suite not in (None, "dev"):
-            raise InputError(f"unknown suite {suite!r}; the available suite is 'dev'")
+        if suite is not None:
+            from oscd_core.synthetic import check_suite
+
+            check_suite(suite)
         tmp = None
         if workdir is None:
             tmp = tempfile.TemporaryDirectory(prefix="oscd-bench-pose-")
@@ -65,8 +68,8 @@ def register(app: typer.Typer, bench_app: typer.Typer) -> None:
             for sc in scene or []:
                 ds = scene_dataset(sc, workdir / sc.name)
                 rows += bench_dataset(ds, workdir / ds.name, preset, anchor)
-            if suite == "dev":
-                for ds in dev_suite_datasets(cache_dir, workdir):
+            if suite is not None:
+                for ds in suite_datasets(suite, cache_dir, workdir):
                     rows += bench_dataset(ds, workdir / ds.name, preset, anchor)
         finally:
             if tmp is not None:

@@ -24,7 +24,7 @@ from ..errors import InputError, OscdError
 from ..io import read_colmap_model, read_image
 from ..pose import Localiser, PoseConfig, build_pose_index
 from ..recon.sfm import SfMConfig, run_sfm
-from ..synthetic import dev_suite
+from ..synthetic import suite_sites
 
 log = logging.getLogger(__name__)
 
@@ -80,8 +80,9 @@ def scene_dataset(scene: Path, work: Path | None = None) -> PoseDataset:
     return PoseDataset(scene.name, ref / "images", ref_gt.cameras, inf / "images", inf_gt.cameras)
 
 
-def dev_suite_datasets(cache_dir: Path | None, work: Path) -> list[PoseDataset]:
-    return [scene_dataset(Path(p), work) for p in dev_suite(cache_dir=cache_dir)]
+def suite_datasets(suite: str, cache_dir: Path | None, work: Path) -> list[PoseDataset]:
+    """The pose datasets of a synthetic suite's scenes ('dev', or the held-out 'test')."""
+    return [scene_dataset(Path(p), work) for p in suite_sites(suite, cache_dir=cache_dir)]
 
 
 # ---------------------------------------------------------------------------------------

@@ -46,8 +46,8 @@ DEV_SUITE: tuple[tuple[str, int], ...] = (
     ("bench_indoor_ff", 11), ("bench_indoor_ff", 12), ("bench_indoor_360", 13),
     ("bench_outdoor_ff", 14), ("bench_outdoor_360", 15), ("bench_outdoor_360", 16),
 )
-#: held-out scenes: the dev suite's six kinds with seeds no default was ever chosen on, so that a
-#: bench on them says whether what was tuned on `dev` holds on scenes it never saw
+#: held-out scenes: the dev suite's six kinds with other seeds, so that a bench on them says whether
+#: what was tuned on `dev` holds on scenes it never saw (README, "Suites")
 TEST_SUITE: tuple[tuple[str, int], ...] = (
     ("bench_indoor_ff", 21), ("bench_indoor_ff", 22), ("bench_indoor_360", 23),
     ("bench_outdoor_ff", 24), ("bench_outdoor_360", 25), ("bench_outdoor_360", 26),
@@ -314,13 +314,18 @@ def cached_site(preset: str | SynthConfig, seed: int, rounds: int = 1, cache_dir
     return path
 
 
+def check_suite(name: str) -> str:
+    """`name` when it names a suite of `SUITES`, else one clear InputError."""
+    if name not in SUITES:
+        raise InputError(f"unknown suite {name!r}; use one of {', '.join(map(repr, SUITES))}")
+    return name
+
+
 def suite_sites(name: str, cache_dir: Path | None = None) -> list[Path]:
     """The scenes of a named suite (`SUITES`: 'dev', the held-out 'test'), generated on
     demand and cached under `cache_dir` (default `$OSCD_CACHE/synthetic` or
     `~/.cache/oscd/synthetic`)."""
-    if name not in SUITES:
-        raise InputError(f"unknown suite {name!r}; use one of {', '.join(map(repr, SUITES))}")
-    return [cached_site(p, s, 1, cache_dir) for p, s in SUITES[name]]
+    return [cached_site(p, s, 1, cache_dir) for p, s in SUITES[check_suite(name)]]
 
 
 def dev_suite(cache_dir: Path | None = None) -> list[Path]:
