@@ -63,6 +63,13 @@ class PoseConfig(BaseModel):
                              "inliers from 4 references and none failed with 6 of 8 (README, session 32)")
     retry_shortlist: int = Field(8, description="VLAD candidates of the second try (at least shortlist; see "
                                  "retry_top_n)")
+    retry_below: int | None = Field(None, description="a localised frame with fewer PnP inliers than this gets "
+                                    "the second try too, and keeps the pose with more inliers (None: twice "
+                                    "min_inliers; min_inliers: only frames that fail). At 100 the worst pose of "
+                                    "dev s14 went from 0.049 m / 0.68° to 0.037 m / 0.51° and of held-out s22 from "
+                                    "0.19 m / 1.8° to 0.07 m / 0.72°; no other dev, held-out or lund_door frame "
+                                    "has so few; at 150 the worst poses of s12, s14 and s21 got worse (README, "
+                                    "session 32)")
     ransac_max_reproj_px: float = Field(3.0, description="PnP RANSAC inlier threshold (working px)")
     ransac_min_iterations: int = 100
     ransac_max_iterations: int = 10000
@@ -522,11 +529,12 @@ class Localiser:
         ranking = torch.argsort(self._gdesc @ gq, descending=True).tolist()
         matched: dict[int, tuple] = {}   # reference image -> (matches, its index, query rows, 3D rows, similarities)
         res = self._attempt(q, qd, cam, w, h, ranking, matched, cfg.shortlist, cfg.top_n, timings, t1)
-        if not res.ok and cfg.retry_top_n > cfg.top_n:
+        below = 2 * cfg.min_inliers if cfg.retry_below is None else cfg.retry_below
+        if cfg.retry_top_n > cfg.top_n and (not res.ok or res.inliers < below):
             retry = self._attempt(q, qd, cam, w, h, ranking, matched,
                                   max(cfg.shortlist, cfg.retry_shortlist, cfg.retry_top_n), cfg.retry_top_n,
                                   timings, time.perf_counter())
-            if retry.ok or retry.inliers > res.inliers:
+            if (retry.ok or not res.ok) and retry.inliers > res.inliers:
                 res = retry
         if res.ok and with_dense:
             res.dense = dense

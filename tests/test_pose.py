@@ -283,8 +283,8 @@ def test_column_argmax_is_torchs_first_maximum_ties_included():
 
 
 def test_a_frame_too_few_references_cannot_localise_gets_a_second_try_with_more(room):
-    """`retry_top_n`: a frame whose PnP from top_n references falls short of min_inliers is tried
-    with more; a frame that localises at once is untouched by the option."""
+    """`retry_top_n`: a frame whose PnP from top_n references falls short of min_inliers (or of
+    retry_below) is tried with more; a frame that localises well at once is untouched."""
     i = room["qry"][0]
     image, cam = room["images"][i], room["cams"][i]
 
@@ -300,9 +300,17 @@ def test_a_frame_too_few_references_cannot_localise_gets_a_second_try_with_more(
     assert again.ok and len(again.retrieved) == 4 and again.inliers >= bar
     rot, dc = pose_errors(again.camera, cam)
     assert rot < 0.5 and dc < 0.03
-    # localised at the first try: the same pose, bit for bit, with or without the second try
+    # a weak pose (localised, fewer inliers than retry_below) takes the second try and keeps its pose
+    weak = dict(top_n=1, shortlist=1, retry_top_n=4, retry_shortlist=6, min_inliers=10)
+    kept = run(**weak, retry_below=10)
+    assert kept.ok and len(kept.retrieved) == 1 and kept.inliers == one.inliers
+    tried = run(**weak, retry_below=bar)
+    assert tried.ok and len(tried.retrieved) == 4 and tried.inliers > kept.inliers
+    # localised well at the first try (inliers above retry_below, default twice min_inliers): the same
+    # pose, bit for bit, with or without the second try
     a, b = run(retry_top_n=0), run(retry_top_n=6, retry_shortlist=8)
-    assert a.ok and np.array_equal(a.camera.R, b.camera.R) and np.array_equal(a.camera.t, b.camera.t)
+    assert a.ok and a.inliers >= 2 * room["config"].min_inliers
+    assert np.array_equal(a.camera.R, b.camera.R) and np.array_equal(a.camera.t, b.camera.t)
     assert a.retrieved == b.retrieved
 
 
