@@ -57,8 +57,9 @@ class PoseConfig(BaseModel):
     top_n: int = Field(4, description="reference images whose 2D-3D matches feed PnP (paper: 4)")
     shortlist: int = Field(6, description="VLAD candidates re-ranked by match count")
     retry_top_n: int = Field(6, description="a frame that PnP cannot localise from top_n references (too few "
-                             "matches or inliers) is tried once more with this many, from a shortlist of "
-                             "retry_shortlist (0: no second try). Only such frames pay for it: on the held-out "
+                             "matches or inliers), or only weakly (retry_below), is tried once more with this "
+                             "many, from a shortlist of retry_shortlist (0: no second try). Only such frames pay "
+                             "for it: on the held-out "
                              "test suite's s22 (brick walls, a rippled floor) two of 25 frames got 37 and 46 "
                              "inliers from 4 references and none failed with 6 of 8 (README, session 32)")
     retry_shortlist: int = Field(8, description="VLAD candidates of the second try (at least shortlist; see "
