@@ -529,10 +529,10 @@ class Localiser:
         gq = torch.from_numpy(vlad(qd, self._vocab))
         ranking = torch.argsort(self._gdesc @ gq, descending=True).tolist()
         matched: dict[int, tuple] = {}   # reference image -> (matches, its index, query rows, 3D rows, similarities)
-        res = self._attempt(q, qd, cam, w, h, ranking, matched, cfg.shortlist, cfg.top_n, timings, t1)
+        res = self._attempt(q, qd, cam, ranking, matched, cfg.shortlist, cfg.top_n, timings, t1)
         below = 2 * cfg.min_inliers if cfg.retry_below is None else cfg.retry_below
         if cfg.retry_top_n > cfg.top_n and (not res.ok or res.inliers < below):
-            retry = self._attempt(q, qd, cam, w, h, ranking, matched,
+            retry = self._attempt(q, qd, cam, ranking, matched,
                                   max(cfg.shortlist, cfg.retry_shortlist, cfg.retry_top_n), cfg.retry_top_n,
                                   timings, time.perf_counter())
             if (retry.ok or not res.ok) and retry.inliers > res.inliers:
@@ -541,8 +541,8 @@ class Localiser:
             res.dense = dense
         return res
 
-    def _attempt(self, q, qd: torch.Tensor, cam: Camera, w: int, h: int, ranking: list[int], matched: dict,
-                 shortlist: int, top_n: int, timings: dict[str, float], t1: float) -> PoseResult:
+    def _attempt(self, q, qd: torch.Tensor, cam: Camera, ranking: list[int], matched: dict, shortlist: int,
+                 top_n: int, timings: dict[str, float], t1: float) -> PoseResult:
         """PnP from the `top_n` best of the first `shortlist` references of `ranking` by match
         count (matches computed once per reference, kept in `matched`); adds its retrieval and
         pose milliseconds to `timings`."""
@@ -573,6 +573,7 @@ class Localiser:
             timings["pose"] += (time.perf_counter() - t2) * 1e3
             return PoseResult("unlocalised", f"only {n_match} 2D-3D matches (< {cfg.min_inliers})",
                               matches=n_match, retrieved=retrieved, candidates=candidates, timings_ms=timings)
+        w, h = q.image_size
         s = max(w, h) / min(max(w, h), cfg.query_max_side)
         try:
             est = estimate_pose_pnp(p2, p3, cam, max_reproj_px=cfg.ransac_max_reproj_px * s,

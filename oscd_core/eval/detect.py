@@ -452,6 +452,15 @@ def _run_round(det: OnlineDetector, frames, every: int = 10) -> tuple[list[Frame
     return results, secs, rss
 
 
+def _warm_detector(ref, index, config: ChangeConfig, intr) -> OnlineDetector:
+    """A fresh detector, warmed up at the round's frame size (`intr`: the round's camera, or
+    cameras by frame, whose sizes then come with the frames)."""
+    det = OnlineDetector(ref, index, config)
+    cam0 = next(iter(ref.cameras.values()))
+    det.warm_up(cam0.resized(intr.width, intr.height) if not isinstance(intr, dict) else cam0)
+    return det
+
+
 def fresh_window_fps(ref, index, config: ChangeConfig, site: Path, windows: dict[str, list[str]],
                      repeats: int = 2) -> dict[str, float]:
     """FPS of each window's frames (by name) run as a round of their own (a fresh detector:
@@ -461,12 +470,10 @@ def fresh_window_fps(ref, index, config: ChangeConfig, site: Path, windows: dict
     whatever the window's views cost to render and fuse."""
     lay = SceneLayout.from_dir(site, use_gt_poses=True)
     intr = inference_camera(lay, ref.cameras)
-    cam0 = next(iter(ref.cameras.values()))
     secs: dict[str, list[float]] = {k: [] for k in windows}
     for _ in range(repeats):
         for key, names in windows.items():
-            det = OnlineDetector(ref, index, config)
-            det.warm_up(cam0.resized(intr.width, intr.height) if not isinstance(intr, dict) else cam0)
+            det = _warm_detector(ref, index, config, intr)
             _, s, _ = _run_round(det, frames_from_folder(lay.inference_images, intr, only=set(names)))
             secs[key] += s
             del det
@@ -497,9 +504,7 @@ def bench_long(scene: str | Path, cache: str | Path, config: ChangeConfig, train
     for key, site in (("short", scene), ("long", long_path)):
         lay = SceneLayout.from_dir(site, use_gt_poses=True)
         intr = inference_camera(lay, ref.cameras)
-        det = OnlineDetector(ref, index, config)
-        cam0 = next(iter(ref.cameras.values()))
-        det.warm_up(cam0.resized(intr.width, intr.height) if not isinstance(intr, dict) else cam0)
+        det = _warm_detector(ref, index, config, intr)
         rss0 = rss_bytes()
         t0 = time.perf_counter()
         results, secs, rss = _run_round(det, frames_from_folder(lay.inference_images, intr))

@@ -17,15 +17,16 @@ from oscd_core.recon.reference import build_reference
 torch.set_num_threads(1)
 
 
-def scene_setup(scene: Path) -> dict:
+def scene_setup(scene: Path, cache_root: Path | None = None) -> dict:
     """The `cpu` preset, the cached reference (dev: /work/cache/bench_update, 1500 iterations; lund_door
-    sites: /work/cache/real_refs, 700; a long site, `<cache>/long/<scene>_n<N>`, its scene's), GT masks,
-    GT inference poses and the frames."""
+    sites: /work/cache/real_refs, 700; a long site, `<cache>/long/<scene>_n<N>`, its scene's; `cache_root`:
+    another cache, e.g. the held-out suite's), GT masks, GT inference poses and the frames."""
     layout = SceneLayout.from_dir(scene, use_gt_poses=True)
     cfg = ChangeConfig.preset("cpu")
     real = "lund" in scene.name
     name = scene.name.rsplit("_n", 1)[0] if scene.parent.name == "long" else scene.name
-    cache = Path("/work/cache/real_refs" if real else "/work/cache/bench_update") / name
+    root = cache_root or Path("/work/cache/real_refs" if real else "/work/cache/bench_update")
+    cache = Path(root) / name
     ref, index = build_reference(layout.reference_images, cache, layout.reference_model,
                                  train=train_config("cpu", 700) if real else "cpu", pose=cfg.pose, progress=False)
     gt = load_gt_masks(layout.gt_masks) if layout.gt_masks is not None else None
@@ -75,11 +76,12 @@ def run(s, k, step, seed=1):
     return s
 
 
-def online_round(su: dict):
-    """One sequential online round of a `scene_setup` on its GT poses: (detector, online masks by frame)."""
+def online_round(su: dict, keep_views: bool = False):
+    """One sequential online round of a `scene_setup` on its GT poses: (detector, online masks by frame);
+    `keep_views`: the detector keeps each frame's image, render and cues (the baselines need them)."""
     from oscd_core.change.online import detect_online
 
-    det = OnlineDetector(su["ref"], su["index"], su["cfg"])
+    det = OnlineDetector(su["ref"], su["index"], su["cfg"], keep_views=keep_views)
     online = {r.name: r.mask for r in detect_online(su["ref"], su["index"], su["frames"], su["cfg"], detector=det,
                                                     poses=su["poses"], progress=False, sequential=True)}
     return det, online
