@@ -52,6 +52,28 @@ def test_same_seed_gives_identical_files(tiny_campaign, tmp_path):
     assert not mismatch and not errors
 
 
+def test_resurvey_adds_the_survey_of_the_state_before_each_round(tiny_campaign, tmp_path):
+    """`resurvey` adds round_002/reference_scene/ (the survey's cameras on the state round 1 left)
+    and changes no other file; its depth moves only where round 1's changes stand."""
+    site = generate_site("tiny", 7, tmp_path / "re", rounds=2, resurvey=True)
+    base = [f for f in _files(tiny_campaign) if f != "manifest.json"]
+    extra = sorted(set(_files(site)) - set(base) - {"manifest.json"})
+    _, mismatch, errors = filecmp.cmpfiles(tiny_campaign, site, base, shallow=False)
+    assert not mismatch and not errors
+    assert extra and all(f.startswith("round_002/reference_scene/") for f in extra)
+    m = load_manifest(site)
+    assert "reference_dir" not in m["rounds"][0] and m["rounds"][1]["reference_dir"] == "round_002/reference_scene"
+    old, new = tiny_campaign / "reference_scene", site / "round_002/reference_scene"
+    for f in ("cameras.txt", "images.txt"):
+        assert (old / "sparse_gt" / f).read_bytes() == (new / "sparse_gt" / f).read_bytes()
+    moved = []
+    for name in m["reference"]["views"]:
+        d0, d1 = (np.load(r / "depth" / name.replace(".png", ".npy")) for r in (old, new))
+        moved.append(float(np.mean(np.abs(d0 - d1) > 1e-4)))
+    assert max(moved) > 0.005 and max(moved) < 0.4          # round 1's objects, not the whole site
+    assert sum(v > 0 for v in moved) >= 2
+
+
 def test_other_seed_gives_other_site():
     cfg = get_preset("tiny")
     a, _ = build_site(cfg, np.random.default_rng([7, 0]))
@@ -246,6 +268,9 @@ def test_cli_reports_bad_preset_in_one_line(tmp_path):
                          capture_output=True, text=True, timeout=120)
     assert res.returncode == 2
     assert "unknown synthetic preset" in res.stderr and "Traceback" not in res.stderr
+    res = subprocess.run([sys.executable, "-m", "flows.cli", "synth", "--resurvey", "--out", str(tmp_path / "y")],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and "--resurvey needs --rounds 2" in res.stderr and not (tmp_path / "y").exists()
 
 
 def test_cached_site_reuses_and_regenerates_on_version_change(tmp_path):

@@ -23,6 +23,9 @@ def synth(
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="output folder (replaced if an earlier site)"),
     rounds: int = typer.Option(1, "--rounds", "-r", help="successive inspection rounds"),
     preview: bool = typer.Option(False, "--preview", help="also write <out>/preview.png (contact sheet)"),
+    resurvey: bool = typer.Option(False, "--resurvey", help="with --rounds ≥ 2: also retake the survey before each "
+                                  "round k ≥ 2 on the state round k−1 left (round_NNN/reference_scene/), the "
+                                  "ceiling of what a scene update can give that round"),
     suite: Optional[str] = typer.Option(None, "--suite", help="generate/cache a named suite instead: dev, or "
                                          "test (held-out seeds)"),
     list_presets: bool = typer.Option(False, "--list", help="list the presets and exit"),
@@ -71,7 +74,9 @@ def synth(
         if preview:
             typer.echo(str(path / "preview.png"))
         return
-    path = generate_site(preset, seed, out, rounds=rounds, preview=preview)
+    if resurvey and rounds < 2:
+        raise InputError("--resurvey needs --rounds 2 or more: round 1 is compared against the survey itself")
+    path = generate_site(preset, seed, out, rounds=rounds, preview=preview, resurvey=resurvey)
     typer.echo(str(path))
     if preview:
         typer.echo(str(path / "preview.png"))

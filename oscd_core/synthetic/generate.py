@@ -133,11 +133,13 @@ def _config_hash(config: SynthConfig) -> str:
     return hashlib.sha256(config.model_dump_json().encode()).hexdigest()[:16]
 
 
-def _layout_doc(rounds: int) -> dict:
+def _layout_doc(rounds: int, resurvey: bool = False) -> dict:
     return {
         "reference": "reference_scene/{images/*.png, depth/*.npy, sparse_gt/ (COLMAP text, PINHOLE, with points)}",
         "rounds": ("single round: inference_scene/ and gt_mask/ at the top level (PASLCD layout)" if rounds == 1
-                   else "round_NNN/{inference_scene/, gt_mask/}; round k changes the state left by round k-1"),
+                   else "round_NNN/{inference_scene/, gt_mask/}; round k changes the state left by round k-1"
+                   + ("; round_NNN/reference_scene/ (k >= 2): the survey retaken on the state round k-1 left"
+                      if resurvey else "")),
         "gt_mask": "PNG 0/255, same basenames as the inference images; 255 = first-hit surface of a changed "
                    "object before or after the round",
         "depth": "float32 z-depth in metres along the camera axis at pixel centres; 0 = no surface (sky)",
@@ -146,7 +148,8 @@ def _layout_doc(rounds: int) -> dict:
 
 
 def generate_site(preset: str | SynthConfig, seed: int, out: str | Path, rounds: int = 1,
-                  preview: bool = False, device: str = "cpu", inference_views: int | None = None) -> Path:
+                  preview: bool = False, device: str = "cpu", inference_views: int | None = None,
+                  resurvey: bool = False) -> Path:
     """Generate one synthetic site (reference + `rounds` inspection rounds) into `out`.
 
     `inference_views`: a long round (issue 13): each round is captured along the same
@@ -154,6 +157,11 @@ def generate_site(preset: str | SynthConfig, seed: int, out: str | Path, rounds:
     changes and distractors as the preset's site of this seed (they are drawn with the
     preset's views, as without the option; only the per-view exposure jitter is drawn per
     view). None: the preset's output, unchanged.
+
+    `resurvey`: each round k ≥ 2 also gets `round_NNN/reference_scene/`, the survey retaken on
+    the state round k−1 left (the survey's cameras, light and sensor noise; only the objects
+    differ), so every round folder is a PASLCD-online scene of its own. Detection against it is
+    the ceiling a scene update can give round k (README, "Scene update"). Changes nothing else.
 
     `out` must be missing, empty or an earlier output of this generator (it is replaced)."""
     config = get_preset(preset)
@@ -163,7 +171,8 @@ def generate_site(preset: str | SynthConfig, seed: int, out: str | Path, rounds:
     if out.exists() and (not out.is_dir() or (any(out.iterdir()) and not (out / MANIFEST).is_file())):
         raise InputError(f"{out} exists and is not an earlier synthetic site; choose an empty or new folder")
     t0 = time.perf_counter()
-    write_site_atomically(out, lambda tmp: _generate(config, seed, tmp, rounds, device, inference_views), preview)
+    write_site_atomically(out, lambda tmp: _generate(config, seed, tmp, rounds, device, inference_views, resurvey),
+                          preview)
     log.info("synthetic site %s seed %d (%d round(s)) written to %s in %.1f s", config.name, seed, rounds, out,
              time.perf_counter() - t0)
     return out
@@ -183,7 +192,7 @@ def write_site_atomically(out: Path, build: Callable[[Path], dict], preview: boo
 
 
 def _generate(config: SynthConfig, seed: int, out: Path, rounds: int, device: str,
-              inference_views: int | None = None) -> dict:
+              inference_views: int | None = None, resurvey: bool = False) -> dict:
     cap = config.capture
     state, bank = build_site(config, np.random.default_rng([seed, 0]))
     tex = DeviceTextures(bank, device)
@@ -193,12 +202,18 @@ def _generate(config: SynthConfig, seed: int, out: Path, rounds: int, device: st
     ref_cams = reference_cameras(config, state)
     ref_names = [f"ref_{i:04d}" for i in range(len(ref_cams))]
     ref_il = [Illumination(noise_sigma=config.distractors.reference_noise)] * len(ref_cams)
-    ref_dir = out / "reference_scene"
-    imgs, depths, _, _ = _render_capture(state, ref_cams, ref_names, tex, ref_il,
-                                      [[seed, 0, i] for i in range(len(ref_cams))], ref_dir,
-                                      cap.supersample, device, "reference")
-    pts, cols = _sample_points(ref_cams, depths, imgs, cap.n_reference_points, np.random.default_rng([seed, 0, 1]))
-    write_colmap_text(ref_dir / "sparse_gt", {f"{n}.png": c for n, c in zip(ref_names, ref_cams)}, pts, cols)
+
+    def survey(site: SiteState, ref_dir: Path, desc: str) -> int:
+        """Render the survey's views of `site` under the survey's light into `ref_dir`; its point count."""
+        imgs, depths, _, _ = _render_capture(replace(site, light=initial.light), ref_cams, ref_names, tex, ref_il,
+                                             [[seed, 0, i] for i in range(len(ref_cams))], ref_dir,
+                                             cap.supersample, device, desc)
+        pts, cols = _sample_points(ref_cams, depths, imgs, cap.n_reference_points,
+                                   np.random.default_rng([seed, 0, 1]))
+        write_colmap_text(ref_dir / "sparse_gt", {f"{n}.png": c for n, c in zip(ref_names, ref_cams)}, pts, cols)
+        return len(pts)
+
+    n_points = survey(state, out / "reference_scene", "reference")
 
     # -- inspection rounds -----------------------------------------------------------------
     round_docs, all_changes, all_distractors = [], [], []
@@ -206,6 +221,8 @@ def _generate(config: SynthConfig, seed: int, out: Path, rounds: int, device: st
         rng = np.random.default_rng([seed, k])
         rdir_rel = "." if rounds == 1 else f"round_{k:03d}"
         rdir = out / rdir_rel
+        if resurvey and k > 1:
+            survey(state, rdir / "reference_scene", f"resurvey before round {k}")
         path_rng = copy.deepcopy(rng)
         cams = inference_cameras(config, state, rng)
         with _torch_single_thread():
@@ -254,6 +271,7 @@ def _generate(config: SynthConfig, seed: int, out: Path, rounds: int, device: st
             "round": k, "dir": rdir_rel,
             "inference_dir": str(Path(rdir_rel) / "inference_scene"), "gt_mask_dir": str(Path(rdir_rel) / "gt_mask"),
             "views": [f"{n}.png" for n in names], "changes": cdocs, "distractors": distractors,
+            **({"reference_dir": str(Path(rdir_rel) / "reference_scene")} if resurvey and k > 1 else {}),
             "light": post.light.to_dict(), "objects": [o.to_dict() for o in post.objects],
         })
         log.info("round %d: %d changes (%s)", k, len(changes), ", ".join(c.kind for c in changes))
@@ -263,8 +281,8 @@ def _generate(config: SynthConfig, seed: int, out: Path, rounds: int, device: st
         "generator": GENERATOR, "generator_version": GENERATOR_VERSION, "config_hash": _config_hash(config),
         "preset": config.name, "seed": seed, "n_rounds": rounds, "config": config.model_dump(mode="json"),
         **({} if inference_views is None else {"inference_views": int(inference_views)}),
-        "image_size": [cap.width, cap.height], "intrinsics": intrinsics(config), "layout": _layout_doc(rounds),
-        "reference": {"dir": "reference_scene", "views": [f"{n}.png" for n in ref_names], "n_points": int(len(pts)),
+        "image_size": [cap.width, cap.height], "intrinsics": intrinsics(config), "layout": _layout_doc(rounds, resurvey),
+        "reference": {"dir": "reference_scene", "views": [f"{n}.png" for n in ref_names], "n_points": int(n_points),
                       "light": initial.light.to_dict(), "objects": [o.to_dict() for o in initial.objects]},
         "textures": list(bank.names),
         "rounds": round_docs, "changes": all_changes, "distractors": all_distractors,
