@@ -61,11 +61,16 @@ def demo_site_config(preset: str):
 
 def run_rounds(site_dir: Path, store: Path, site_id: str, change, refine_steps: int | None, update: bool = True,
                update_preset: str | dict = "cpu", echo: Callable[[str], None] = print, prefix: str = "",
-               total: int | None = None, first_step: int = 3) -> list[dict]:
+               total: int | None = None, first_step: int = 3, resurvey_train=None) -> list[dict]:
     """Every inspection round of a synthetic site through `inspection_round` (the survey
     done); per round: F1 / mIoU vs GT, the stale-change rate (pixels flagged on earlier
     rounds' changes only, `oscd_core.eval.campaign`), the update's held-out PSNR and
-    counts, seconds, and the store's growth (MiB on disk)."""
+    counts, seconds, and the store's growth (MiB on disk).
+
+    `resurvey_train` (training settings; a site made with `resurvey`): the ceiling of a scene
+    update instead. Round 1 runs against the survey, each round k ≥ 2 against its resurvey
+    (the survey retaken on the state round k−1 left), surveyed with these settings as a site
+    of its own in the same store (`<site_id>-resurvey-k`, its round 1); no update."""
     from flows import campaign
     from oscd_core.eval.campaign import (added_regions, far_from_changes, round_errors, stale_change_rate,
                                          stale_change_rate_by_kind, stale_regions)
@@ -76,17 +81,28 @@ def run_rounds(site_dir: Path, store: Path, site_id: str, change, refine_steps: 
     manifest = load_manifest(site_dir)
     site = CampaignStore(store).site(site_id)
     rows = []
+    update = update and resurvey_train is None
     for i, r in enumerate(manifest["rounds"], start=1):
         step = f"{first_step + i - 1}/{total} " if total else ""
+        sid, here = site_id, site
+        if resurvey_train is not None and i > 1:
+            if "reference_dir" not in r:
+                raise InputError(f"{site_dir} has no resurvey of round {i}: generate it with `oscd synth --resurvey`")
+            sid = f"{site_id}-resurvey-{i}"
+            echo(f"{prefix}{step}resurvey before round {i} → 3DGS → pose index → commit")
+            ref = site_dir / r["reference_dir"]
+            campaign.reference_survey(sid, str(ref / "images"), str(store), colmap=str(ref / "sparse_gt"),
+                                      train=resurvey_train)
+            here = CampaignStore(store).site(sid)
         echo(f"{prefix}{step}inspection round {i}: online detection → post-refinement"
              f"{' → scene update' if update else ''} → commit + tag")
-        t, size0 = time.perf_counter(), site.disk_bytes()
-        res = campaign.inspection_round(site_id, str(site_dir / r["inference_dir"] / "images"), str(store),
+        t, size0 = time.perf_counter(), here.disk_bytes()
+        res = campaign.inspection_round(sid, str(site_dir / r["inference_dir"] / "images"), str(store),
                                         gt=str(site_dir / r["gt_mask_dir"]), change=change,
                                         refine_steps=refine_steps, update=update, update_preset=update_preset)
-        k = res["round"]
-        names = [str(n) for n in site.view().frames(k)["names"]]
-        masks = {n: site.masks(k, j, "refined") for j, n in enumerate(names)}
+        k, kept = i, res["round"]      # the site's round and the store's (a resurvey's site has one round)
+        names = [str(n) for n in here.view().frames(kept)["names"]]
+        masks = {n: here.masks(kept, j, "refined") for j, n in enumerate(names)}
         upd = res.get("update") or {}
         stale = stale_regions(site_dir, k)
         gt = load_gt_masks(site_dir / r["gt_mask_dir"])
@@ -102,7 +118,7 @@ def run_rounds(site_dir: Path, store: Path, site_id: str, change, refine_steps: 
                "update_psnr": upd.get("psnr_heldout"), "update_psnr_before": upd.get("psnr_heldout_before"),
                "update_s": upd.get("seconds"), "removed": upd.get("removed"), "added": upd.get("added"),
                "adapted": upd.get("adapted"), "moved": upd.get("moved"),
-               "store_growth_mib": round((site.disk_bytes() - size0) / 2 ** 20, 3),
+               "store_growth_mib": round((here.disk_bytes() - size0) / 2 ** 20, 3),
                "seconds": round(time.perf_counter() - t, 1)}
         rows.append(row)
         extra = (f"; update: held-out PSNR {_f(row['update_psnr'], '.2f')} dB (reference "

@@ -371,3 +371,28 @@ def test_stale_rate_by_kind_splits_the_earlier_rounds_changes():
     only = stale_regions(site, 2, kind)                            # flag one kind's regions only
     assert stale_change_rate_by_kind(only, site, 2)[kind] == pytest.approx(by_kind[kind])
     assert stale_change_rate(only, whole) == pytest.approx(by_kind[kind])
+
+
+def test_resurvey_campaign_runs_each_later_round_against_its_own_resurvey(tmp_path):
+    """`run_rounds(resurvey_train=…)` (the ceiling of a scene update): round 2 runs as round 1 of a site
+    surveyed on round 2's resurvey, with no update, and re-flags far less of round 1's changes than
+    round 2 against the old survey."""
+    from flows.demo import run_rounds
+    from oscd_core.synthetic import generate_site
+    from storage import CampaignStore
+
+    site_dir = generate_site("tiny", 0, tmp_path / "site", rounds=2, resurvey=True)   # the tests' site + resurveys
+    quiet = lambda m: None  # noqa: E731
+    ceiling = run_rounds(site_dir, ch.surveyed_store(tmp_path / "re"), ch.SITE, ch.CHANGE, ch.REFINE_STEPS,
+                         echo=quiet, resurvey_train=ch.TRAIN)
+    plain = run_rounds(site_dir, ch.surveyed_store(tmp_path / "plain"), ch.SITE, ch.CHANGE, ch.REFINE_STEPS,
+                       update=False, echo=quiet)
+    assert [r["round"] for r in ceiling] == [1, 2] and ceiling[0]["f1"] == pytest.approx(plain[0]["f1"])
+    store = CampaignStore(tmp_path / "re")
+    main, re2 = store.site(ch.SITE), store.site(f"{ch.SITE}-resurvey-2")
+    assert main.completed_rounds() == [0, 1] and re2.completed_rounds() == [0, 1]
+    assert re2.round_summary(1).stages == ["detect", "refine"] and ceiling[1]["update_psnr"] is None
+    print(f"round 2: F1 {ceiling[1]['f1']:.3f} / stale {ceiling[1]['stale_rate']:.4f} against the resurvey, "
+          f"{plain[1]['f1']:.3f} / {plain[1]['stale_rate']:.4f} against the survey")
+    assert plain[1]["stale_rate"] > 0.01 and ceiling[1]["stale_rate"] < 0.5 * plain[1]["stale_rate"]
+    assert ceiling[1]["f1"] > plain[1]["f1"]

@@ -164,14 +164,17 @@ def register_campaign(bench_app: typer.Typer) -> None:
         demo_preset: str = typer.Option("demo", "--settings", help="training / detection settings of a demo preset "
                                                                      "(flows.demo.DEMO_PRESETS): demo, tiny or dev"),
         update_preset: str = typer.Option("cpu", "--update-preset", help="scene update preset"),
-        mode: str = typer.Option("both", "--mode", help="both | update | no-update: which campaigns to run"),
+        mode: str = typer.Option("both", "--mode", help="both | update | no-update | resurvey | all: which "
+                                 "campaigns to run; resurvey: each round k ≥ 2 against the survey retaken on the state "
+                                 "round k−1 left, the ceiling of what an update can give (all: the three)"),
         sets: Optional[list[str]] = typer.Option(None, "--set", help="the update's setting KEY=VALUE (repeatable), "
                                                                      "e.g. --set global_iterations=450"),
         detect_sets: Optional[list[str]] = typer.Option(None, "--detect-set", help="a detection setting "
                                                         "SECTION.KEY=VALUE over the --settings' preset (repeatable), "
                                                         "e.g. --detect-set fusion.value_sh_degree=0"),
     ) -> None:
-        """A multi-round campaign with and without the scene update: per round F1 and stale-change rate."""
+        """A multi-round campaign with and without the scene update (and against resurveys, the update's
+        ceiling): per round F1 and stale-change rate."""
         import shutil
 
         from flows.commands.campaign import prefect_env
@@ -184,8 +187,9 @@ def register_campaign(bench_app: typer.Typer) -> None:
         apply_overrides(UpdateConfig.preset(update_preset), overrides)          # fails before any training
         update_spec = {"preset": update_preset, **overrides} if overrides else update_preset
 
-        modes = {"both": (("update", True), ("no_update", False)), "update": (("update", True),),
-                 "no-update": (("no_update", False),)}
+        campaigns = {"update": True, "no_update": False, "resurvey": False}
+        modes = {"both": ("update", "no_update"), "update": ("update",), "no-update": ("no_update",),
+                 "resurvey": ("resurvey",), "all": ("update", "no_update", "resurvey")}
         if mode not in modes:
             raise InputError(f"unknown --mode {mode!r}; choose one of {sorted(modes)}")
         if demo_preset not in DEMO_PRESETS:
@@ -199,20 +203,22 @@ def register_campaign(bench_app: typer.Typer) -> None:
         out = out.resolve()
         site_id = "bench-site"
         prefect_env(str(out / "surveyed"))
-        site_dir = cached_site(preset, seed, rounds=rounds, cache_dir=out / "site")
+        site_dir = cached_site(preset, seed, rounds=rounds, cache_dir=out / "site",
+                               resurvey="resurvey" in modes[mode])
         template = _survey_template(site_dir, out, site_id, p["train"])
         doc: dict = {"site": str(site_dir), "preset": preset, "seed": seed, "rounds": rounds,
                      "settings": demo_preset, "update_preset": update_preset, "update_overrides": overrides,
                      "detect_overrides": detect_overrides, "campaigns": {}}
-        for name, update in modes[mode]:
+        for name in modes[mode]:
             store = out / name
             if store.exists():
                 shutil.rmtree(store)
             shutil.copytree(template, store, ignore=shutil.ignore_patterns(".locks", ".prefect"))
             typer.echo(f"campaign {name} ...", err=True)
             doc["campaigns"][name] = run_rounds(site_dir, store, site_id, change, p["refine_steps"],
-                                                update=update, update_preset=update_spec,
-                                                echo=lambda m: typer.echo(m, err=True))
+                                                update=campaigns[name], update_preset=update_spec,
+                                                echo=lambda m: typer.echo(m, err=True),
+                                                resurvey_train=p["train"] if name == "resurvey" else None)
             json_path.parent.mkdir(parents=True, exist_ok=True)
             json_path.write_text(json.dumps(doc, indent=1, default=float))
         typer.echo(f"{'campaign':<10}{'round':>6}{'F1':>8}{'prec':>7}{'recall':>7}{'stale %':>9}{'far %':>7}"

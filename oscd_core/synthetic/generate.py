@@ -315,20 +315,23 @@ def cache_root() -> Path:
     return (Path(base) if base else Path.home() / ".cache" / "oscd") / "synthetic"
 
 
-def cached_site(preset: str | SynthConfig, seed: int, rounds: int = 1, cache_dir: Path | None = None) -> Path:
-    """A generated site from the cache, (re)generated when missing or made by another version."""
+def cached_site(preset: str | SynthConfig, seed: int, rounds: int = 1, cache_dir: Path | None = None,
+                resurvey: bool = False) -> Path:
+    """A generated site from the cache, (re)generated when missing or made by another version
+    (`resurvey`: or without the resurveys, which add files and change no other)."""
     config = get_preset(preset)
     root = Path(cache_dir) if cache_dir is not None else cache_root()
     path = root / (f"{config.name}_s{seed}" + ("" if rounds == 1 else f"_r{rounds}"))
     try:
         m = load_manifest(path)
         ok = (m.get("generator_version") == GENERATOR_VERSION and m.get("config_hash") == _config_hash(config)
-              and m.get("seed") == seed and m.get("n_rounds") == rounds)
+              and m.get("seed") == seed and m.get("n_rounds") == rounds
+              and (not resurvey or all("reference_dir" in r for r in m["rounds"][1:])))
     except (InputError, ValueError, OSError):
         ok = False
     if not ok:
         log.info("generating cached synthetic site %s", path)
-        generate_site(config, seed, path, rounds)
+        generate_site(config, seed, path, rounds, resurvey=resurvey)
     return path
 
 
