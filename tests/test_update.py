@@ -16,7 +16,7 @@ from oscd_core.render import blend_weights, rasterize
 from oscd_core.update import UpdateConfig, update_scene
 from oscd_core.update.masks import dilate_mask, erode_mask, scaled_kernel, update_masks
 from oscd_core.update.removal import select_removed
-from oscd_core.update.seed import seed_new_geometry
+from oscd_core.update.seed import carve_changed, seed_new_geometry
 
 A_CENTER, B_CENTER, HALF = np.array([-0.6, -0.3]), np.array([0.8, 0.5]), 0.25
 GEOMETRY = ("means", "log_scales", "quats", "opacity_logits")
@@ -139,6 +139,30 @@ def test_seed_points_lie_in_the_changed_volumes(scene):
     near = np.minimum(footprint_distance(seeds.points, A_CENTER), footprint_distance(seeds.points, B_CENTER))
     assert np.mean(near < 0.3) > 0.9
     assert np.mean((seeds.points[:, 2] > -0.2) & (seeds.points[:, 2] < 0.8)) > 0.9
+
+
+def test_photo_consistent_carving_finds_the_revealed_ground_not_the_visual_hull(scene):
+    """Where box B was removed the masks' visual hull is B's old volume, which no view sees now:
+    plain carving fills it; photo-consistent carving (`carve_photo`) puts the points on the ground
+    the frames show there. At added box A both lie in A's volume."""
+    cams, images = scene["cams"], [f for f, _ in scene["frames"]]
+    depth = []
+    with torch.no_grad():
+        for c in cams:
+            out = rasterize(scene["ref"], c, backend="numba")
+            depth.append((out.depth / out.alpha.clamp_min(1e-6)).numpy())
+    heights = {}
+    for photo in (None, 0.05):
+        cfg = CONFIG.model_copy(update={"carve_photo": photo})
+        seeds = carve_changed(images, cams, scene["masks"], depth, cfg, np.random.default_rng(0))
+        in_b = footprint_distance(seeds.points, B_CENTER) < 0
+        in_a = footprint_distance(seeds.points, A_CENTER) < 0
+        assert in_b.sum() > 30 and in_a.sum() > 30
+        heights[photo] = (seeds.points[in_b, 2], seeds.points[in_a, 2])
+    hull_b, photo_b = heights[None][0], heights[0.05][0]
+    assert np.mean(hull_b > 0.2) > 0.3                       # plain carving: B's empty volume
+    assert np.mean(np.abs(photo_b) < 0.1) > 0.7              # photo-consistent: the ground it revealed (0.18 plain)
+    assert np.mean((heights[0.05][1] > -0.1) & (heights[0.05][1] < 0.6)) > 0.8   # A: its own volume
 
 
 def test_official_rule_deletes_the_ground_behind_an_added_object_ours_keeps_it(scene):

@@ -38,6 +38,10 @@ class UpdateConfig(BaseModel):
     carve_samples: int = Field(400, description="masked pixels per view sampled by the space-carving fallback")
     carve_depths: int = Field(48, description="depths along each sampled ray tested by the carving fallback")
     carve_min_fraction: float = Field(0.8, description="a carved point lies in the masks of ≥ this share of views seeing it")
+    carve_photo: float | None = Field(None, gt=0.0, description="carving keeps, per ray, only the depth whose colour "
+                                      "the other views inside their masks agree on best (mean absolute difference "
+                                      "below this, in [0, 1] colour): the changed surface instead of the masks' "
+                                      "visual hull (None: every depth inside the hull)")
     max_new_points: int = Field(4000, description="cap of seed points (subsampled, seeded)")
     learn_new_positions: bool = Field(True, description="new Gaussians' means are trained (the official code "
                                                          "freezes them by accident)")

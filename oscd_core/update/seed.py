@@ -104,9 +104,19 @@ def carve_changed(images: Sequence[np.ndarray], cameras: Sequence[Camera], masks
                   ref_depths: Sequence[np.ndarray], config: UpdateConfig, rng: np.random.Generator) -> SeedPoints:
     """Space carving of the masks: points on masked rays (depths 0.2–2× the reference
     surface's) that land inside the masks of ≥ `carve_min_fraction` of the other views
-    whose image they fall in (at least one)."""
+    whose image they fall in (at least one).
+
+    `carve_photo` (a colour difference, None: off): per ray only the one depth whose colour
+    agrees best with the other views that see it inside their masks (the mean absolute
+    difference of 3×3-blurred colours, from at least two views), kept when below it: the
+    surface the changed pixels show (the ground a removed object revealed, the front of an
+    added one) instead of the masks' whole visual hull, whose inside no view sees."""
+    import cv2
+
     pts, cols = [], []
     factors = np.geomspace(0.2, 2.0, config.carve_depths)
+    photo = config.carve_photo
+    smooth = [cv2.blur(np.asarray(im, np.float32), (3, 3)) for im in images] if photo is not None else None
     for i, (im, cam, m, dref) in enumerate(zip(images, cameras, masks, ref_depths)):
         rows, colsi = np.nonzero(m)
         if rows.size == 0:
@@ -122,14 +132,26 @@ def carve_changed(images: Sequence[np.ndarray], cameras: Sequence[Camera], masks
         X = (xc.reshape(-1, 3) - cam.t) @ cam.R
         sees = np.zeros(len(X), int)
         votes = np.zeros(len(X), int)
+        diff = np.zeros(len(X))
+        own = np.repeat(smooth[i][r, c], config.carve_depths, axis=0) if photo is not None else None
         for j, (cj, mj) in enumerate(zip(cameras, masks)):
             if j == i:
                 continue
             uv, zj = cj.project(X)
             inframe = (zj > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < cj.width) & (uv[:, 1] >= 0) & (uv[:, 1] < cj.height)
+            uv = np.where(inframe[:, None], uv, 0.0)
+            inside = inframe & _inside(mj, uv)
             sees += inframe
-            votes += inframe & _inside(mj, np.where(inframe[:, None], uv, 0.0))
+            votes += inside
+            if photo is not None:
+                diff += inside * np.abs(_colors_at(smooth[j], uv) - own).mean(1)
         ok = (sees >= 1) & (votes >= config.carve_min_fraction * np.maximum(sees, 1))
+        if photo is not None:      # one depth per ray: the most photo-consistent, if consistent enough
+            score = np.where(ok & (votes >= 2), diff / np.maximum(votes, 1), np.inf).reshape(-1, config.carve_depths)
+            best = np.argmin(score, 1)
+            keep = np.zeros_like(score, bool)
+            keep[np.arange(len(best)), best] = score[np.arange(len(best)), best] < photo
+            ok = keep.reshape(-1)
         if ok.any():
             pts.append(X[ok])
             cols.append(np.repeat(im[r, c], config.carve_depths, axis=0)[ok].astype(np.float32))
