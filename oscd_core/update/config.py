@@ -38,10 +38,11 @@ class UpdateConfig(BaseModel):
     carve_samples: int = Field(400, description="masked pixels per view sampled by the space-carving fallback")
     carve_depths: int = Field(48, description="depths along each sampled ray tested by the carving fallback")
     carve_min_fraction: float = Field(0.8, description="a carved point lies in the masks of ≥ this share of views seeing it")
-    carve_photo: float | None = Field(None, gt=0.0, description="carving keeps, per ray, only the depth whose colour "
+    carve_photo: float | None = Field(0.1, gt=0.0, description="carving keeps, per ray, only the depth whose colour "
                                       "the other views inside their masks agree on best (mean absolute difference "
                                       "below this, in [0, 1] colour): the changed surface instead of the masks' "
-                                      "visual hull (None: every depth inside the hull)")
+                                      "visual hull (None: every depth inside the hull, the paper preset; README, "
+                                      "session 33)")
     max_new_points: int = Field(4000, description="cap of seed points (subsampled, seeded)")
     learn_new_positions: bool = Field(True, description="new Gaussians' means are trained (the official code "
                                                          "freezes them by accident)")
@@ -191,5 +192,5 @@ UPDATE_PRESETS: dict[str, dict] = {
     "paper": {"removal_rule": "paper", "erode_px": 0, "kernel_side": 0, "selective_background": "black", "freeze_unchanged": False, "reset_all_opacity": True, "opacity_reset_at": 50,
               "exposure_model": False, "replay_every": 0, "color_fit_iterations": 0, "fill_uncovered": False,
               "unseen_max_weight": 0.0, "global_color_unchanged": "visible",
-              "learn_new_positions": False},
+              "learn_new_positions": False, "carve_photo": None},
 }
