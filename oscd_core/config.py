@@ -8,7 +8,7 @@ validated); `parse_assignments` reads the CLI's `--set section.key=value` option
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence, TypeVar
+from typing import Any, Mapping, Sequence, TypeVar, get_args
 
 from pydantic import BaseModel, ValidationError
 
@@ -39,8 +39,8 @@ def _flatten(overrides: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 def apply_overrides(config: M, overrides: Mapping[str, Any] | None) -> M:
     """A validated copy of a settings model with `overrides` applied: {"section.key": value}
     (dotted paths into nested models; nested mappings are accepted too). Values may be
-    strings as typed on a command line ("1", "true"). An unknown key or a bad value is one
-    InputError naming the key and the choices."""
+    strings as typed on a command line ("1", "true"; "none" unsets a setting that may be
+    None). An unknown key or a bad value is one InputError naming the key and the choices."""
     if not overrides:
         return config
     data = config.model_dump()
@@ -53,7 +53,8 @@ def apply_overrides(config: M, overrides: Mapping[str, Any] | None) -> M:
                 where = ".".join(parts[:i]) or type(config).__name__
                 raise InputError(f"unknown setting {key!r}: {where} has {', '.join(sorted(fields))}")
             if i == len(parts) - 1:
-                node[part] = value
+                optional = type(None) in get_args(fields[part].annotation)
+                node[part] = None if optional and isinstance(value, str) and value.lower() == "none" else value
                 break
             sub = fields[part].annotation
             if not (isinstance(sub, type) and issubclass(sub, BaseModel)):

@@ -47,6 +47,13 @@ def test_apply_overrides_is_validated():
         ChangeConfig.preset("cpu", {"max_side.x": 1})
     with pytest.raises(InputError, match="invalid setting fusion.mask_rule"):
         ChangeConfig.preset("cpu", {"fusion.mask_rule": "vote"})
+    # "none" unsets an optional setting, and is a bad value for one that may not be None
+    from oscd_core.update import UpdateConfig
+
+    assert UpdateConfig.preset("cpu").carve_photo is not None
+    assert apply_overrides(UpdateConfig.preset("cpu"), {"carve_photo": "None"}).carve_photo is None
+    with pytest.raises(InputError, match="invalid setting carve_samples"):
+        apply_overrides(UpdateConfig.preset("cpu"), {"carve_samples": "none"})
     assert parse_assignments(["a.b=1", " c = x "]) == {"a.b": "1", "c": "x"}
     with pytest.raises(InputError, match="KEY=VALUE"):
         parse_assignments(["nokey"])
