@@ -29,6 +29,21 @@ def pr(masks, gt):
     return {"precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn, 1), "fp_px": fp, "fn_px": fn}
 
 
+def moved_overlap(masks, gt, cams, changes):
+    """Recall on moved objects' GT where the hulls of their old and new places overlap, and elsewhere."""
+    moved = [c for c in changes if c["kind"] == "moved"]
+    out = {"overlap": [0, 0], "apart": [0, 0]}
+    for n, g in gt.items():
+        both = np.zeros(g.shape, bool)
+        for c in moved:
+            both |= changes_hull(cams[n], [{"box_before": c["box_before"]}]) & changes_hull(cams[n], [{"box_after": c["box_after"]}])
+        region = changes_hull(cams[n], moved) & (g > 0)
+        m = _fit(masks.get(n), g.shape)
+        for key, r in (("overlap", region & both), ("apart", region & ~both)):
+            out[key][0] += int((m & r).sum()); out[key][1] += int(r.sum())
+    return {k: {"recall": h / max(t, 1), "gt_px": t} for k, (h, t) in out.items()}
+
+
 def by_kind(masks, gt, cams, changes):
     out = {}
     for kind in sorted({c["kind"] for c in changes}):
@@ -57,11 +72,13 @@ def main():
         cams = {Path(n).stem: c for n, c in read_colmap_model(scene / "inference_scene" / "sparse_gt").cameras.items()}
         gt = su["gt"]
         key = f"{site.name}:{k}"
-        rows[key] = {name: {**pr(ms, gt), "by_kind": by_kind(ms, gt, cams, changes)}
+        rows[key] = {name: {**pr(ms, gt), "by_kind": by_kind(ms, gt, cams, changes),
+                        "moved": moved_overlap(ms, gt, cams, changes)}
                      for name, ms in (("online", on), ("refined", ref), ("mv3dcd", mv))}
         for name, r in rows[key].items():
             print(key, name, f"P {r['precision']:.3f} R {r['recall']:.3f}",
-                  " ".join(f"{kd} {v['recall']:.2f}" for kd, v in r["by_kind"].items()), flush=True)
+                  " ".join(f"{kd} {v['recall']:.2f}" for kd, v in r["by_kind"].items()),
+              " ".join(f"moved {kd} {v['recall']:.2f} ({v['gt_px']} px)" for kd, v in r["moved"].items()), flush=True)
         out.write_text(json.dumps(rows, indent=1) + "\n")
 
 
