@@ -148,9 +148,8 @@ def carve_changed(images: Sequence[np.ndarray], cameras: Sequence[Camera], masks
         ok = (sees >= 1) & (votes >= config.carve_min_fraction * np.maximum(sees, 1))
         if photo is not None:      # one depth per ray: the most photo-consistent, if consistent enough
             score = np.where(ok & (votes >= 2), diff / np.maximum(votes, 1), np.inf).reshape(-1, config.carve_depths)
-            best = np.argmin(score, 1)
             keep = np.zeros_like(score, bool)
-            keep[np.arange(len(best)), best] = score[np.arange(len(best)), best] < photo
+            keep[np.arange(len(score)), np.argmin(score, 1)] = score.min(1) < photo
             ok = keep.reshape(-1)
         if ok.any():
             pts.append(X[ok])

@@ -15,18 +15,9 @@ from common import online_round, scene_setup  # noqa: E402
 
 from oscd_core.change import baselines  # noqa: E402
 from oscd_core.change.online import refine  # noqa: E402
-from oscd_core.eval.campaign import changes_hull, _fit  # noqa: E402
+from oscd_core.eval.campaign import _fit, changes_hull, round_errors  # noqa: E402
 from oscd_core.io import read_colmap_model  # noqa: E402
 from oscd_core.synthetic import load_manifest  # noqa: E402
-
-
-def pr(masks, gt):
-    tp = fp = fn = 0
-    for n, g in gt.items():
-        m = _fit(masks.get(n), g.shape)
-        g = g > 0
-        tp += int((m & g).sum()); fp += int((m & ~g).sum()); fn += int((~m & g).sum())
-    return {"precision": tp / max(tp + fp, 1), "recall": tp / max(tp + fn, 1), "fp_px": fp, "fn_px": fn}
 
 
 def moved_overlap(masks, gt, cams, changes):
@@ -72,7 +63,7 @@ def main():
         cams = {Path(n).stem: c for n, c in read_colmap_model(scene / "inference_scene" / "sparse_gt").cameras.items()}
         gt = su["gt"]
         key = f"{site.name}:{k}"
-        rows[key] = {name: {**pr(ms, gt), "by_kind": by_kind(ms, gt, cams, changes),
+        rows[key] = {name: {**round_errors(ms, gt), "by_kind": by_kind(ms, gt, cams, changes),
                         "moved": moved_overlap(ms, gt, cams, changes)}
                      for name, ms in (("online", on), ("refined", ref), ("mv3dcd", mv))}
         for name, r in rows[key].items():

@@ -19,14 +19,15 @@ sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "../
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../2026-12-26/scripts"))
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from common import online_round  # noqa: E402
-from mv3dcd_gap import pr  # noqa: E402
 from screen import parse  # noqa: E402
 
 from oscd_core.change.config import ChangeConfig  # noqa: E402
 from oscd_core.change.online import frames_from_folder, refine  # noqa: E402
-from oscd_core.eval.campaign import changes_hull, far_from_changes, stale_change_rate, stale_regions  # noqa: E402
+from oscd_core.eval.campaign import (changes_hull, far_from_changes, round_errors, stale_change_rate,  # noqa: E402
+                                     stale_regions)
 from oscd_core.eval.detect import scores  # noqa: E402
 from oscd_core.io import load_gt_masks, read_colmap_model, read_image  # noqa: E402
+from oscd_core.metrics import psnr  # noqa: E402
 from oscd_core.render import rasterize  # noqa: E402
 from oscd_core.synthetic import load_manifest  # noqa: E402
 from storage import CampaignStore  # noqa: E402
@@ -46,13 +47,14 @@ def off_path(gaussians, resurvey: Path, changes) -> dict:
         img = img / 255.0 if img.max() > 1.5 else img
         with torch.no_grad():
             ren = rasterize(gaussians, cam).color.clamp(0, 1).numpy().astype(np.float64)
+        # a 3×4 affine colour map (not the update's per-channel gain + bias): the round's white balance mixes channels
         X = np.concatenate([ren.reshape(-1, 3), np.ones((ren.shape[0] * ren.shape[1], 1))], 1)
         A, *_ = np.linalg.lstsq(X, img.reshape(-1, 3), rcond=None)
-        err = ((np.clip(X @ A, 0, 1) - img.reshape(-1, 3)) ** 2).mean(1).reshape(ren.shape[:2])
-        all_db.append(-10 * np.log10(max(err.mean(), 1e-12)))
+        matched = np.clip(X @ A, 0, 1).reshape(img.shape)
+        all_db.append(psnr(matched, img))
         hull = changes_hull(cam, changes)
         if hull.sum() > 50:
-            in_db.append(-10 * np.log10(max(err[hull].mean(), 1e-12)))
+            in_db.append(psnr(matched[hull], img[hull]))
     return {"psnr_offpath": float(np.mean(all_db)), "psnr_offpath_changed": float(np.mean(in_db)) if in_db else None}
 
 
@@ -82,7 +84,7 @@ def main():
     det, on = online_round(su)
     ref = refine(det.state, progress=None)
     stale = stale_regions(site_dir, k + 1)
-    q = pr(ref, gt)
+    q = round_errors(ref, gt)
     row.update({"online": scores(on, gt)["f1"], "refined": scores(ref, gt)["f1"], "precision": q["precision"],
                 "recall": q["recall"], "stale": stale_change_rate(ref, stale),
                 "stale_far": stale_change_rate(ref, far_from_changes(stale, gt))})
