@@ -197,6 +197,25 @@ class FusionConfig(BaseModel):
                                "resolution), so a thresholded mask's outline lies a few pixels off the object's. "
                                "The cpu/gpu presets use 0.02 (6 px at 320): on the dev and real suites +0.001 to "
                                "+0.026 F1 per scene, online and refined (README)")
+    segment_fill: float | None = Field(None, gt=0.0, le=1.0, description="object-level completion "
+                                       "(`change.segments`): a segment of R_ref (its Gaussians off the floor, "
+                                       "linked at `segment_link` × their spacing) whose pixels the round's masks "
+                                       "flag at least this share of, over its views so far, is flagged whole "
+                                       "(None: off, the paper). A moved object over its own old place or a "
+                                       "repaint that keeps the texture changed whole, but the cues see only part "
+                                       "of it. The cpu/gpu presets use 0.4 (README, session 34)")
+    segment_link: float = Field(1.5, gt=0.0, description="segments: single linkage at this many × the "
+                                "reference Gaussians' typical spacing")
+    segment_isolation_link: float | None = Field(3.0, gt=0.0, description="segments: a segment must also lie in "
+                                                 "a segment at this longer link (None: no check). Alone, the short "
+                                                 "link splits real façades into parts that an added object in front "
+                                                 "half covers, and a long one joins neighbouring objects (README)")
+    segment_min_gaussians: int = Field(50, ge=1, description="segments: the smallest component that is one")
+    segment_max_share: float = Field(0.1, gt=0.0, le=1.0, description="segments: the largest component that "
+                                     "is one, as a share of R_ref's Gaussians (larger: walls, façades)")
+    segment_min_weight: float = Field(0.25, gt=0.0, le=1.0, description="segments: a pixel belongs to the "
+                                      "segment of its dominant Gaussian where that Gaussian's blending weight is at "
+                                      "least this")
     snap_eps: float = Field(1e-4, gt=0.0, description="the guided filter's regulariser (colours in [0, 1]): "
                             "smaller follows weaker edges")
     regulariser: bool = Field(True, description="the log(1 + mean(M)^2) term of L_SSF (False: paper's ablation)")
@@ -381,7 +400,7 @@ OUR_FUSION = {"mask_rule": "fused_cue", "cue_weight": 0.75, "online_mask_thresho
               "refine_steps": None, "refine_steps_per_view": 10, "refine_keeps_online": True, "refine_lobe": False,
               "offline_steps": None, "min_weight": 3e-3, "render_stop": True, "min_reference_alpha": 0.2,
               "project_values": True, "support_cue": 0.9, "max_value": 1.0, "snap_radius": 0.02, "value_sh_degree": 1,
-              "decay_views": 25, "decay_power": 1.0}
+              "decay_views": 25, "decay_power": 1.0, "segment_fill": 0.4}
 
 CHANGE_PRESETS: dict[str, dict] = {
     # 2-core CPU (the default): frames up to 640 px (the 320x240 dev suite at full size), the

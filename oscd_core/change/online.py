@@ -36,6 +36,7 @@ from .cues import ChangeCues, compute_cues, get_dense_features
 from .fusion import fuse_frame, optimise
 from .pipeline import pipelined, with_intra_op_threads
 from .representation import ChangeState, ChangeView
+from .segments import segments_for
 from .snap import edge_guide
 
 log = logging.getLogger(__name__)
@@ -132,6 +133,7 @@ class OnlineDetector:
         self.reference = _as_reference(reference)
         self.gaussians = self.reference.gaussians.detach().to("cpu")
         self.state = ChangeState.create(self.gaussians, self.config.fusion)
+        self.state.segments = segments_for(self.gaussians, list(self.reference.cameras.values()), self.config.fusion)
         self.pose_index = pose_index
         self._localiser = localiser
         self.features = get_dense_features(self.config.cues)
@@ -260,8 +262,7 @@ class OnlineDetector:
         self.state.add_view(p.view)
         fuse_frame(self.state, self.config.fusion.n_iter if n_iter is None else n_iter)
         t1 = time.perf_counter()
-        mask = self.state.mask(len(self.state.views) - 1, threshold=self.config.fusion.online_threshold())
-        self.state.keep_online(len(self.state.views) - 1, mask)
+        mask = self.state.online_mask(len(self.state.views) - 1)
         t2 = time.perf_counter()
         p.timings_ms.update(fusion=(t1 - t0) * 1e3, mask=(t2 - t1) * 1e3)
         if self.keep_views:
@@ -357,24 +358,25 @@ def detect_offline(reference, pose_index, frames: Iterable[Frame], config: Chang
         r.mask = None
     n = det.config.fusion.offline_budget(len(det.state.views)) if steps is None else steps
     optimise(det.state, n, progress="offline fusion")
-    return results, det.state.masks()
+    return results, det.state.complete_masks(det.state.masks())
 
 
 def replay_online(geometry: Gaussians, views: list[ChangeView], config: ChangeConfig | str | None = None,
-                  n_iter: int | None = None, rule: str | None = None
+                  n_iter: int | None = None, rule: str | None = None, segments: np.ndarray | None = None
                   ) -> tuple[dict[str, np.ndarray], float, ChangeState]:
     """Re-run only the online fusion on views already prepared (same poses and cues) with
     another n_iter (or another mask `rule`): masks, fusion seconds and the final state
-    (benchmark sweeps and variants)."""
+    (benchmark sweeps and variants). `segments`: R_ref's object segments for
+    `fusion.segment_fill` (e.g. the detector's `state.segments`; default: from `geometry`, no floor)."""
     cfg = resolve_config(config)
     st = ChangeState.create(geometry, cfg.fusion)
+    st.segments = segments if segments is not None else segments_for(geometry, (), cfg.fusion)
     masks = {}
     t0 = time.perf_counter()
     for v in views:
         st.add_view(v)
         fuse_frame(st, n_iter)
-        masks[v.name] = st.mask(len(st.views) - 1, rule, cfg.fusion.online_threshold())
-        st.keep_online(len(st.views) - 1, masks[v.name])
+        masks[v.name] = st.online_mask(len(st.views) - 1, rule)
     return masks, time.perf_counter() - t0, st
 
 

@@ -28,6 +28,7 @@ from ..render import BlendWeights
 from .config import FusionConfig
 from .densify import Splits, effective_render
 from .lobe import lobe_term
+from .segments import SegmentVotes, complete, pixel_segments
 from .snap import snap_mask
 from .spill import ARRAYS, ViewCache
 
@@ -244,6 +245,8 @@ class ChangeState:
     support: torch.Tensor | None = None   # per Gaussian: views that see it (`view_support`, `support_views`)
     support_upto: int = 0                 # ... counted over views[:support_upto]
     online: dict[int, np.ndarray] = field(default_factory=dict)   # view -> its online mask, bit-packed
+    segments: np.ndarray | None = None    # per reference Gaussian: its object segment, −1 none (`segments`)
+    votes: SegmentVotes | None = None     # the online masks' votes per segment so far
 
     @classmethod
     def create(cls, gaussians: Gaussians, config: FusionConfig | None = None) -> "ChangeState":
@@ -400,6 +403,44 @@ class ChangeState:
                 mask &= observed
         return mask
 
+    def online_mask(self, i: int, rule: str | None = None) -> np.ndarray:
+        """View i's online mask: `mask` at the online threshold, kept for the refined masks
+        (`keep_online`) and completed to whole segments by the votes of the views up to i
+        (`fusion.segment_fill`; its own mask votes, the completion does not)."""
+        mask = self.mask(i, rule, threshold=self.config.online_threshold())
+        self.keep_online(i, mask)
+        if self.config.segment_fill is None or self.segments is None:
+            return mask
+        labels = self.pixel_segments(i)
+        if self.votes is None:
+            self.votes = SegmentVotes(int(self.segments.max()) + 1)
+        self.votes.add(labels, mask)
+        return complete(mask, labels, self.votes.whole(self.config.segment_fill))
+
+    def pixel_segments(self, i: int) -> np.ndarray:
+        """The segment of each pixel of view i (H·W int32, −1: none; `segments.pixel_segments`)."""
+        return pixel_segments(self.views[i], self.segments, self.config.segment_min_weight, self.config.compiled)
+
+    def complete_masks(self, masks: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """`masks` of all views (by name) completed to whole segments by their own votes
+        (`fusion.segment_fill`; unchanged when it is off)."""
+        if self.config.segment_fill is None or self.segments is None:
+            return masks
+        return self._whole_segments(masks, {v.name: self._labels(i) for i, v in enumerate(self.views)
+                                            if v.name in masks})
+
+    def _labels(self, i: int) -> np.ndarray:
+        """`pixel_segments` of view i, as int16 when the segments allow (kept for a round's views)."""
+        labels = self.pixel_segments(i)
+        return labels.astype(np.int16) if len(self.segments) and self.segments.max() < 2 ** 15 - 1 else labels
+
+    def _whole_segments(self, masks: dict[str, np.ndarray], labels: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        votes = SegmentVotes(int(self.segments.max()) + 1)
+        for name, lab in labels.items():
+            votes.add(lab, masks[name])
+        whole = votes.whole(self.config.segment_fill)
+        return {name: complete(m, labels[name], whole) if name in labels else m for name, m in masks.items()}
+
     def reference_alpha(self, i: int) -> torch.Tensor:
         """R_ref's accumulated opacity at view i (H×W): the row sums of W_view (the weights
         kept, ≥ `min_weight`)."""
@@ -415,17 +456,27 @@ class ChangeState:
         if self.config.refine_keeps_online:
             self.__dict__.setdefault("online", {})[i] = np.packbits(mask.reshape(-1))
 
-    def refined_masks(self) -> dict[str, np.ndarray]:
-        """The masks after refinement: the state's, united with each view's online mask where
-        one was kept (`refine_keeps_online`)."""
-        masks = self.masks()
-        if not self.config.refine_keeps_online:
-            return masks
+    def kept_online_masks(self) -> dict[str, np.ndarray]:
+        """The online masks kept by `keep_online` (before their completion to whole segments), by name."""
+        out = {}
         for i, packed in self.__dict__.get("online", {}).items():
             v = self.views[i]
-            m = masks[v.name]
-            masks[v.name] = m | np.unpackbits(packed, count=m.size).astype(bool).reshape(m.shape)
-        return masks
+            out[v.name] = np.unpackbits(packed, count=v.n_pixels).astype(bool).reshape(v.height, v.width)
+        return out
+
+    def refined_masks(self, whole_segments: bool = True) -> dict[str, np.ndarray]:
+        """The masks after refinement: the state's, united with each view's online mask where
+        one was kept (`refine_keeps_online`), completed to whole segments (`complete_masks`)
+        unless `whole_segments` is False."""
+        kept = self.kept_online_masks() if self.config.refine_keeps_online else {}
+        fill = whole_segments and self.config.segment_fill is not None and self.segments is not None
+        masks, labels = {}, {}
+        for i, v in enumerate(self.views):       # one pass: a spilled view is read back once
+            m = self.mask(i)
+            masks[v.name] = m | kept[v.name] if v.name in kept else m
+            if fill:
+                labels[v.name] = self._labels(i)
+        return self._whole_segments(masks, labels) if fill else masks
 
     def drop_lobe(self) -> None:
         """One value per Gaussian from here on: d, its Adam moments and the config keep the lobe's
@@ -444,7 +495,8 @@ class ChangeState:
                            self.exp_avg_sq.clone(), self.step, list(self.views), copy.deepcopy(self.rng), self.cache,
                            list(self.reservoir), None if self.splits is None else self.splits.copy(),
                            None if self.support is None else self.support.clone(), self.support_upto,
-                           dict(self.__dict__.get("online", {})))
+                           dict(self.__dict__.get("online", {})), self.__dict__.get("segments"),
+                           copy.deepcopy(self.__dict__.get("votes")))
 
     def reset(self) -> None:
         """Forget the optimisation (d and Adam moments to zero, splits undone); keep the views."""
@@ -455,3 +507,4 @@ class ChangeState:
             t.zero_()
         self.step = 0
         self.rng = np.random.default_rng(self.config.seed)
+        self.votes = None

@@ -300,16 +300,21 @@ def bench_scene(scene: str | Path, cache: str | Path, config: ChangeConfig, trai
                                "refined": flagged_fraction(refined, names, shape)}
     # the other mask rule (a variant): the same fusion runs, masks thresholded by the other rule
     other = other_rule(config.fusion.mask_rule)
-    variant, _, _ = replay_online(det.gaussians, state0.views, config, rule=other)
-    out["variants"] = {f"online_{other}": scores(variant, gt), f"refined_{other}": scores(det.state.masks(other), gt)}
+    segments = det.state.segments
+    variant, _, _ = replay_online(det.gaussians, state0.views, config, rule=other, segments=segments)
+    out["variants"] = {f"online_{other}": scores(variant, gt),
+                       f"refined_{other}": scores(det.state.complete_masks(det.state.masks(other)), gt)}
+    if config.fusion.segment_fill is not None and config.fusion.refine_keeps_online:   # the same masks, not completed
+        out["variants"]["online_no_segment_fill"] = scores(state0.kept_online_masks(), gt)
+        out["variants"]["refined_no_segment_fill"] = scores(det.state.refined_masks(whole_segments=False), gt)
     # the paper's configuration (`paper` preset: its cues, mask rule and refinement) on the same poses
     out["paper"] = paper_on_same_views(det, state0.views, gt, names, shape)
     off = ChangeState.create(det.gaussians, config.fusion)
-    off.views = list(state0.views)
+    off.views, off.segments = list(state0.views), segments
     t0 = time.perf_counter()
     optimise(off, config.fusion.offline_budget(len(off.views)) if offline_steps is None else offline_steps,
              progress="offline fusion")
-    out["offline"] = scores(off.masks(), gt)
+    out["offline"] = scores(off.complete_masks(off.masks()), gt)
     out["offline_s"] = time.perf_counter() - t0
     cams = {r.name: r.camera for r in ok}
     out["baselines"] = {
@@ -330,7 +335,7 @@ def bench_scene(scene: str | Path, cache: str | Path, config: ChangeConfig, trai
     non_fusion_s = loops["sequential"]["non_fusion_s"]
     out["sweep"] = {}
     for n in SWEEP:
-        masks, fs, _ = replay_online(det.gaussians, state0.views, config, n_iter=n)
+        masks, fs, _ = replay_online(det.gaussians, state0.views, config, n_iter=n, segments=segments)
         out["sweep"][str(n)] = {"f1": scores(masks, gt)["f1"], "fps": len(results) / (non_fusion_s + fs)}
     return out
 

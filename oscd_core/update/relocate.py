@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from ..camera import Camera, fit_plane, rotation_angle_deg, similarity_align
+from ..camera import Camera, floor_plane, rotation_angle_deg, similarity_align
 from ..gaussians import Gaussians, sh_to_rgb, single_linkage, typical_spacing
 from ..render import rasterize
 from .config import UpdateConfig
@@ -72,39 +72,6 @@ class Relocation:
                 "explained": num(self.explained, 3), "l1_moved": num(self.l1_moved, 5),
                 "l1_rebuilt": num(self.l1_rebuilt, 5), "l1_without": num(self.l1_without, 5),
                 "accepted": self.accepted}
-
-
-def floor_plane(cameras: Sequence[Camera], points: np.ndarray | None = None, spacing: float = 0.0,
-                tries: int = 300) -> tuple[np.ndarray, float | None]:
-    """The scene's up direction (unit) and its floor: the dominant plane of `points` (RANSAC, inliers
-    within `spacing`, normals within 35° of the cameras' up) as (normal, offset) with normal·x =
-    offset on it; without such a plane, the mean of the cameras' up axes (OpenCV cameras: −y) and
-    None. Cameras that look down a little tilt their mean up axis by as much; a floor does not."""
-    up = np.mean([-np.asarray(c.R, np.float64)[1] for c in cameras], 0)
-    up = up / np.linalg.norm(up) if np.linalg.norm(up) > 1e-9 else np.array([0.0, 0.0, 1.0])
-    if points is None or len(points) < 50 or spacing <= 0:
-        return up, None
-    rng = np.random.default_rng(0)
-    pts = np.asarray(points, np.float64)
-    pts = pts[rng.choice(len(pts), min(len(pts), 20000), replace=False)]
-    best, best_n = None, 0
-    for _ in range(tries):
-        a, b, c = pts[rng.choice(len(pts), 3, replace=False)]
-        n = np.cross(b - a, c - a)
-        if np.linalg.norm(n) < 1e-12:
-            continue
-        n = n / np.linalg.norm(n)
-        n = n if n @ up >= 0 else -n
-        if n @ up < np.cos(np.radians(35)):
-            continue
-        inl = np.abs((pts - a) @ n) <= spacing
-        if inl.sum() > best_n:
-            best, best_n = inl, int(inl.sum())
-    if best is None or best_n < 0.05 * len(pts):
-        return up, None
-    centre, n, _ = fit_plane(pts[best])
-    n = n if n @ up >= 0 else -n
-    return n, float(n @ centre)
 
 
 def _turn(axis: np.ndarray, angle: float) -> np.ndarray:
