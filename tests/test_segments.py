@@ -168,3 +168,22 @@ def test_segment_votes_survive_a_pickle_and_a_fork(scene):
     assert np.array_equal(again.votes.flagged, st.votes.flagged)
     a, b = st.refined_masks(), again.refined_masks()
     assert all(np.array_equal(a[n], b[n]) for n in a)
+
+
+def test_the_detector_finds_the_floor_with_the_pose_index_cameras_when_the_reference_has_none(scene):
+    """A campaign's detector gets the reference Gaussians alone (no cameras) and the pose index:
+    the index's survey cameras give the floor, so the segments are those of the reference with cameras."""
+    from oscd_core.change import ChangeConfig, OnlineDetector
+    from oscd_core.recon.reference import ReferenceScene
+
+    g, part, cams, seg = scene
+
+    class Index:                 # what the detector reads of a PoseIndex for the segments
+        def cameras(self):
+            return {f"ref_{i}": c for i, c in enumerate(cams)}
+
+    with_cameras = OnlineDetector(ReferenceScene(g, {f"ref_{i}": c for i, c in enumerate(cams)}), None, "cpu")
+    from_index = OnlineDetector(g, Index(), "cpu")
+    assert np.array_equal(from_index.state.segments, with_cameras.state.segments)
+    assert np.array_equal(from_index.state.segments, seg)          # the config's links are the defaults
+    assert (OnlineDetector(g, None, "paper").state.segments is None)  # off in the paper preset

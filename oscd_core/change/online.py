@@ -133,7 +133,10 @@ class OnlineDetector:
         self.reference = _as_reference(reference)
         self.gaussians = self.reference.gaussians.detach().to("cpu")
         self.state = ChangeState.create(self.gaussians, self.config.fusion)
-        self.state.segments = segments_for(self.gaussians, list(self.reference.cameras.values()), self.config.fusion)
+        # the floor of the object segments needs the survey's cameras: the reference's, or the pose index's
+        survey = list(self.reference.cameras.values()) or \
+            (list(pose_index.cameras().values()) if hasattr(pose_index, "cameras") else [])
+        self.state.segments = segments_for(self.gaussians, survey, self.config.fusion)
         self.pose_index = pose_index
         self._localiser = localiser
         self.features = get_dense_features(self.config.cues)
