@@ -49,9 +49,9 @@ def reference_segments(gaussians: Gaussians, cameras: Sequence[Camera] = (), lin
     """A segment per Gaussian of `gaussians` (int32, −1: none), as the module docstring says: the
     components at `link` × the typical spacing, of `min_gaussians` to `max_share` of the scene,
     that are also part of such a component at `isolation_link` (None: no such check; what lies in
-    one must still hold `min_gaussians`). `cameras`
-    give the up direction of the floor's search (without any, there is no floor and a floor
-    joins whatever stands on it into one large component, which is no segment)."""
+    one must still hold `min_gaussians`). `cameras` give the up direction of the floor's search
+    (without any, there is no floor and a floor joins whatever stands on it into one large
+    component, which is no segment)."""
     pts = gaussians.means.detach().cpu().numpy().astype(np.float64)
     out = np.full(len(pts), -1, np.int32)
     if len(pts) < max(5, min_gaussians):

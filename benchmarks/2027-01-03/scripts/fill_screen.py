@@ -2,7 +2,7 @@
 the `cpu` preset), its masks before completion, then per variant the online masks completed causally
 (votes of frames 1..k) and the refined ones by all views.
 
-    python fill_screen.py OUT.json MODE SCENE[:CACHE_ROOT] ...
+    python fill_screen.py OUT.json MODE [fusion.KEY=VALUE ...] SCENE[:CACHE_ROOT] ...
 
 MODE (the keys of the JSON files it wrote):
   link   one link, 2.0 / 2.5 / 3.0, no isolation check           -> fill_sweep.json   (L{link}/t{fill})
@@ -32,10 +32,15 @@ def scene_key(spec: str) -> str:
     return scene.name if not scene.name.startswith("round_") else f"{scene.parent.name}/{scene.name}"
 
 
-def scene_round(spec: str):
-    """(scene_setup dict, state, online masks before completion, refined masks before completion)."""
+def scene_round(spec: str, overrides: dict | None = None):
+    """(scene_setup dict, state, online masks before completion, refined masks before completion);
+    `overrides`: settings of the `cpu` preset ({"fusion.n_iter": 4}, …)."""
     scene, _, root = spec.partition(":")
     su = scene_setup(Path(scene), Path(root) if root else None)
+    if overrides:
+        from oscd_core.change.config import ChangeConfig
+
+        su["cfg"] = ChangeConfig.preset("cpu", overrides)
     det, _ = online_round(su)
     st = det.state
     raw_on = st.kept_online_masks()
@@ -93,11 +98,13 @@ FILLS = {"link": (0.3, 0.35, 0.4, 0.45, 0.5, 0.6), "pair": (0.3, 0.35, 0.4, 0.45
 def main():
     out, mode = Path(sys.argv[1]), sys.argv[2]
     rows = json.loads(out.read_text()) if out.exists() else {}
-    for spec in sys.argv[3:]:
+    sets = [a for a in sys.argv[3:] if a.startswith("fusion.") and "=" in a]
+    overrides = {k: json.loads(v) for k, v in (a.split("=", 1) for a in sets)}
+    for spec in sys.argv[3 + len(sets):]:
         key, t0 = scene_key(spec), time.time()
         if key in rows:
             continue
-        su, st, raw_on, raw_ref = scene_round(spec)
+        su, st, raw_on, raw_ref = scene_round(spec, overrides)
         gt = su["gt"]
         row = {"base": {"online": scores(raw_on, gt)["f1"], "refined": scores(raw_ref, gt)["f1"]}}
         for prefix, seg, strong in variants(mode, su, st):
