@@ -2,24 +2,18 @@
 refined = complete(refined state ∪ completed online, the default's votes) ∪ completed online, against the
 default. Fill 0.4, the code's segments; GT poses, the `cpu` preset (`fill_screen.scene_round`).
 usage: fill_keep.py OUT.json SCENE[:CACHE_ROOT] …"""
-import json
 import os
 import sys
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from pathlib import Path  # noqa: E402
 
-from fill_screen import completed, scene_key, scene_round  # noqa: E402
+from fill_screen import completed, each_scene, scene_round  # noqa: E402
 
 from oscd_core.change.segments import SegmentVotes, complete, pixel_segments  # noqa: E402
 from oscd_core.eval.detect import scores  # noqa: E402
 
-out = Path(sys.argv[1])
-rows = json.loads(out.read_text()) if out.exists() else {}
-for spec in sys.argv[2:]:
-    key = scene_key(spec)
-    if key in rows:
-        continue
+for key, spec, rows in each_scene(Path(sys.argv[1]), sys.argv[2:]):
     su, st, raw_on, raw_ref = scene_round(spec)
     fill = st.config.segment_fill
     on, default = completed(st, st.segments, raw_on, raw_ref, fill)
@@ -33,4 +27,3 @@ for spec in sys.argv[2:]:
     rows[key] = {"online": scores(on, gt)["f1"], "refined": scores(default, gt)["f1"],
                  "refined_keep_completed": scores(keep, gt)["f1"]}
     print(key, {k: round(v, 4) for k, v in rows[key].items()}, flush=True)
-    out.write_text(json.dumps(rows, indent=1))

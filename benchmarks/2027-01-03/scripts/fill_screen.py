@@ -32,6 +32,16 @@ def scene_key(spec: str) -> str:
     return scene.name if not scene.name.startswith("round_") else f"{scene.parent.name}/{scene.name}"
 
 
+def each_scene(out: Path, specs):
+    """(key, spec, rows) for each scene not yet in the JSON `out` (rows by scene), which is written after each."""
+    rows = json.loads(out.read_text()) if out.exists() else {}
+    for spec in specs:
+        key = scene_key(spec)
+        if key not in rows:
+            yield key, spec, rows
+            out.write_text(json.dumps(rows, indent=1))
+
+
 def scene_round(spec: str, overrides: dict | None = None):
     """(scene_setup dict, state, online masks before completion, refined masks before completion);
     `overrides`: settings of the `cpu` preset ({"fusion.n_iter": 4}, …)."""
@@ -97,13 +107,10 @@ FILLS = {"link": (0.3, 0.35, 0.4, 0.45, 0.5, 0.6), "pair": (0.3, 0.35, 0.4, 0.45
 
 def main():
     out, mode = Path(sys.argv[1]), sys.argv[2]
-    rows = json.loads(out.read_text()) if out.exists() else {}
     sets = [a for a in sys.argv[3:] if a.startswith("fusion.") and "=" in a]
     overrides = {k: json.loads(v) for k, v in (a.split("=", 1) for a in sets)}
-    for spec in sys.argv[3 + len(sets):]:
-        key, t0 = scene_key(spec), time.time()
-        if key in rows:
-            continue
+    for key, spec, rows in each_scene(out, sys.argv[3 + len(sets):]):
+        t0 = time.time()
         su, st, raw_on, raw_ref = scene_round(spec, overrides)
         gt = su["gt"]
         row = {"base": {"online": scores(raw_on, gt)["f1"], "refined": scores(raw_ref, gt)["f1"]}}
@@ -116,7 +123,6 @@ def main():
         rows[key] = row
         print(key, " | ".join(f"{k} {v['online']:.4f}/{v['refined']:.4f}" for k, v in row.items()
                               if isinstance(v, dict)), flush=True)
-        out.write_text(json.dumps(rows, indent=1))
 
 
 if __name__ == "__main__":
