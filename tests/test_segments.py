@@ -80,7 +80,7 @@ def test_compiled_pixel_segments_match_the_python_reference():
     crow = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
     col = rng.integers(0, N, crow[-1]).astype(np.int32)
     val = rng.random(crow[-1]).astype(np.float32)
-    val[::7] = val[1::7][: len(val[::7])] if len(val) > 1 else val[::7]   # some equal weights
+    val[1::2] = val[::2][: len(val[1::2])]      # neighbours of equal weight: the first one wins
     segs = rng.integers(-1, 5, N).astype(np.int32)
 
     class View:
@@ -173,7 +173,7 @@ def test_segment_votes_survive_a_pickle_and_a_fork(scene):
 def test_the_detector_finds_the_floor_with_the_pose_index_cameras_when_the_reference_has_none(scene):
     """A campaign's detector gets the reference Gaussians alone (no cameras) and the pose index:
     the index's survey cameras give the floor, so the segments are those of the reference with cameras."""
-    from oscd_core.change import ChangeConfig, OnlineDetector
+    from oscd_core.change import OnlineDetector
     from oscd_core.recon.reference import ReferenceScene
 
     g, part, cams, seg = scene
