@@ -28,12 +28,9 @@ import logging
 from typing import Sequence
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
 from ..camera import Camera, floor_plane
-from ..gaussians import Gaussians, typical_spacing
+from ..gaussians import Gaussians, single_linkage, typical_spacing
 
 try:
     from numba import njit
@@ -88,9 +85,7 @@ def _components(pts: np.ndarray, cameras: Sequence[Camera], eps: float, min_gaus
         if floor is not None:
             off = np.abs(pts @ up - floor) > 0.5 * eps
     idx = np.flatnonzero(off)
-    pairs = cKDTree(pts[idx]).query_pairs(eps, output_type="ndarray")
-    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(idx), len(idx)))
-    labels = connected_components(graph, directed=False)[1]
+    labels = single_linkage(pts[idx], eps)
     size = np.bincount(labels)
     ok = (size >= min_gaussians) & (size <= max_share * len(pts))
     out = np.full(len(pts), -1, np.int64)

@@ -44,19 +44,10 @@ def segments(ref, cams, link=1.5, colour=None, n_min=50, max_share=0.1):
 
 
 def pixel_labels(view, seg, min_w=0.25):
-    crow = view.crow.numpy().astype(np.int64)
-    col = view.col.numpy().astype(np.int64)
-    val = view.val.numpy()
-    P = len(crow) - 1
-    pix = np.repeat(np.arange(P), np.diff(crow))
-    order = np.lexsort((-val, pix))
-    first = np.ones(len(order), bool)
-    first[1:] = pix[order][1:] != pix[order][:-1]
-    sel = order[first]
-    lab = np.full(P, -1, np.int64)
-    good = val[sel] >= min_w
-    lab[pix[sel][good]] = seg[col[sel][good]]
-    return lab.reshape(view.height, view.width)
+    """The segment of each pixel's dominant Gaussian (H×W; `segments.pixel_segments`)."""
+    from oscd_core.change.segments import pixel_segments
+
+    return pixel_segments(view, seg.astype(np.int32), min_w).astype(np.int64).reshape(view.height, view.width)
 
 
 def fill(masks, labels, t):

@@ -7,17 +7,12 @@ from pathlib import Path
 import numpy as np
 from fill3d import raw_round, segments
 
+from oscd_core.change.segments import pixel_segments
+
 def dominant(view, min_w=0.25):
-    crow = view.crow.numpy().astype(np.int64); col = view.col.numpy().astype(np.int64); val = view.val.numpy()
-    P = len(crow) - 1
-    pix = np.repeat(np.arange(P), np.diff(crow))
-    order = np.lexsort((-val, pix))
-    first = np.ones(len(order), bool); first[1:] = pix[order][1:] != pix[order][:-1]
-    sel = order[first]
-    g = np.full(P, -1, np.int64)
-    good = val[sel] >= min_w
-    g[pix[sel][good]] = col[sel][good]
-    return g.reshape(view.height, view.width)
+    """Each pixel's dominant Gaussian (−1: none): `pixel_segments` with every Gaussian a segment of its own."""
+    return pixel_segments(view, np.arange(view.n_gaussians, dtype=np.int32), min_w).astype(np.int64).reshape(
+        view.height, view.width)
 
 for spec in sys.argv[1:]:
     scene = spec.partition(":")[0]
