@@ -385,20 +385,27 @@ def test_schedule_budgets_steps_per_training_frame_up_to_the_caps():
     assert (gpu.selective_iterations, gpu.global_iterations) == (3000, 1000)
 
 
-def test_new_gaussians_over_what_the_round_never_saw_are_found():
-    """unseen.unsupported_new: from a survey view, a new blob in front of ground that no
-    frame of the round saw is unsupported; one in front of ground the round saw is not, and
-    reference rows never are."""
-    from oscd_core.update.unseen import unseen_pixels, unsupported_new
+def _half_seen_ground():
+    """(ground with ids, [a survey camera], its unseen pixels): the round's two cameras look at one side of
+    the ground, the survey camera at all of it."""
+    from oscd_core.update.unseen import unseen_pixels
 
-    rng = np.random.default_rng(3)
-    gr = ground(rng)
+    gr = ground(np.random.default_rng(3))
     gr.ids = torch.arange(len(gr))
     w, h = 120, 90
     round_cams = [Camera.look_at([-1.6, y, 2.4], [-1.2, y, 0.0], [0, 0, 1], 0.9 * w, 0.9 * w, w / 2, h / 2, w, h)
                   for y in (-0.3, 0.3)]
     survey = [Camera.look_at([0.0, -3.0, 2.6], [0.0, 0.0, 0.0], [0, 0, 1], 0.9 * w, 0.9 * w, w / 2, h / 2, w, h)]
-    unseen = unseen_pixels(gr, round_cams, survey)
+    return gr, survey, unseen_pixels(gr, round_cams, survey)
+
+
+def test_new_gaussians_over_what_the_round_never_saw_are_found():
+    """unseen.unsupported_new: from a survey view, a new blob in front of ground that no
+    frame of the round saw is unsupported; one in front of ground the round saw is not, and
+    reference rows never are."""
+    from oscd_core.update.unseen import unsupported_new
+
+    gr, survey, unseen = _half_seen_ground()
     assert 0.05 < unseen[0].mean() < 0.9           # the survey view sees both parts of the ground
     new = blob([[1.2, 0.0, 0.6], [-1.2, 0.0, 0.3]], [(1.0, 0.0, 0.0), (0.0, 1.0, 0.0)], [0.12, 0.12, 0.12])
     both = Gaussians.concat([gr, new])
@@ -409,6 +416,27 @@ def test_new_gaussians_over_what_the_round_never_saw_are_found():
     assert not drop[:len(gr)].any()
     none = unsupported_new(both, torch.zeros(len(both), dtype=torch.bool), survey, unseen, 0.5)
     assert not none.any()
+
+
+def test_unsupported_new_gaussians_layered_behind_each_other_are_all_found():
+    """unseen.unsupported_new with passes: a small new blob hidden from the survey view behind a large
+    opaque one, both over ground no frame of the round saw. One pass finds only the front one (the
+    other's weight there is what the front one lets through); the next pass, without it, finds the
+    one behind; the ground is never dropped."""
+    from oscd_core.update.unseen import unsupported_new
+
+    gr, survey, unseen = _half_seen_ground()
+    eye, front = np.asarray(survey[0].center, np.float64), np.array([1.2, 0.0, 0.6])
+    layers = Gaussians.concat([blob(front[None], [(1.0, 0.0, 0.0)], [0.3] * 3, opacity_logit=8.0),
+                               blob((eye + 1.12 * (front - eye))[None], [(0.0, 0.0, 1.0)], [0.05] * 3)])
+    both = Gaussians.concat([gr, layers])
+    is_new = torch.zeros(len(both), dtype=torch.bool)
+    is_new[len(gr):] = True
+    one = unsupported_new(both, is_new, survey, unseen, 0.5)
+    assert one.tolist()[-2:] == [True, False]
+    found = unsupported_new(both, is_new, survey, unseen, 0.5, max_passes=20)
+    assert found.tolist()[-2:] == [True, True]
+    assert not found[:len(gr)].any()
 
 
 def test_colours_outside_the_change_can_be_left_to_the_least_squares(scene, updated):

@@ -157,6 +157,9 @@ class UpdateConfig(BaseModel):
                                      "sum above this (pixels of full weight) are dropped: nothing of the round "
                                      "supports them there (unseen.unsupported_new; needs the reference cameras; "
                                      "0: off)")
+    unseen_passes: int = Field(20, ge=1, description="passes of that check: each finds, without the rows dropped "
+                               "before, what they hid (layers of depth-ambiguous pieces, one behind the other). "
+                               "1: one pass (until session 35: fading on dev s12 0.293 dB, s13 0.148; README)")
     # --- runtime
     sh_degree: int | None = Field(None, description="SH degree of the result (None: the reference's)")
     backend: str = "numba"

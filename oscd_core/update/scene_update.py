@@ -211,7 +211,7 @@ def update_scene(reference: Gaussians, frames: Sequence[tuple[np.ndarray, Camera
     if cfg.unseen_max_weight > 0 and unseen is not None:
         on_cpu = result.detach().to("cpu")
         new_rows = ~torch.isin(on_cpu.ids, source.ids.cpu()) & ~torch.isin(on_cpu.ids, torch.from_numpy(moved_ids))
-        drop = unsupported_new(on_cpu, new_rows, work, unseen, cfg.unseen_max_weight)
+        drop = unsupported_new(on_cpu, new_rows, work, unseen, cfg.unseen_max_weight, cfg.unseen_passes)
         n_unsupported = int(drop.sum())
         if n_unsupported:
             result = result.select((~drop).to(result.device))

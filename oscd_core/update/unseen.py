@@ -35,14 +35,27 @@ def unseen_pixels(reference: Gaussians, round_cams: Sequence[Camera], reference_
 
 
 def unsupported_new(g: Gaussians, new: torch.Tensor, reference_cams: Sequence[Camera],
-                    unseen: Sequence[np.ndarray], max_weight: float) -> torch.Tensor:
+                    unseen: Sequence[np.ndarray], max_weight: float, max_passes: int = 1) -> torch.Tensor:
     """N bool: rows of `new` whose blending weights summed over the `unseen` pixels of the
-    reference views exceed `max_weight` (in pixels of full weight)."""
-    hit = torch.zeros(len(g))
-    for cam, u in zip(reference_cams, unseen):
-        if not u.any():
-            continue
-        bw = blend_weights(g, cam)
-        sel = torch.from_numpy(np.ascontiguousarray(u).reshape(-1))[bw.pixel] & new[bw.gaussian]
-        hit.index_add_(0, bw.gaussian[sel], bw.weight[sel])
-    return new & (hit > max_weight)
+    reference views exceed `max_weight` (in pixels of full weight), found again without them up
+    to `max_passes` times: what a dropped row hid is seen once it is gone, so the pieces layered
+    behind it are found by the next pass (a pass renders only the views where rows were dropped)."""
+    keep = torch.ones(len(g), dtype=torch.bool)
+    todo = [k for k, u in enumerate(unseen) if u.any()]
+    per_view: dict[int, torch.Tensor] = {}
+    for _ in range(max_passes):
+        idx = torch.nonzero(keep).squeeze(1)
+        sub = g.select(idx)
+        sub_new = new[idx]
+        for k in todo:
+            bw = blend_weights(sub, reference_cams[k])
+            sel = torch.from_numpy(np.ascontiguousarray(unseen[k]).reshape(-1))[bw.pixel] & sub_new[bw.gaussian]
+            per_view[k] = torch.zeros(len(g)).index_add_(0, idx[bw.gaussian[sel]], bw.weight[sel])
+        if not per_view:
+            break
+        drop = keep & new & (torch.stack(list(per_view.values())).sum(0) > max_weight)
+        if not drop.any():
+            break
+        keep &= ~drop
+        todo = [k for k, h in per_view.items() if (h[drop] > 0).any()]
+    return new & ~keep
