@@ -21,7 +21,6 @@ det, on = online_round(su)
 st = det.state
 gt = su["gt"]
 raw_on = st.kept_online_masks()
-on_state_masks = {v.name: st.mask(i, threshold=st.config.online_threshold()) for i, v in enumerate(st.views)}
 s2 = st.fork()
 ref = refine(s2, progress=None)
 ref_state = s2.masks()          # refined state's masks, no union, no completion
