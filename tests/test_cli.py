@@ -181,6 +181,26 @@ def test_user_error_in_a_fresh_process_has_no_traceback(tmp_path):
         "create it first (oscd site create)"]
 
 
+def test_campaign_environment_holds_when_prefect_was_imported_first(tmp_path):
+    """`oscd bench campaign` imported Prefect (through `tasks`) before it prepared the campaign's
+    environment, so Prefect kept its defaults: a 20 s ephemeral-server start-up timeout, under
+    which a loaded machine failed the survey, and the user's PREFECT_HOME instead of the campaign's."""
+    code = ("import tasks\n"                                   # loads Prefect and its settings
+            "from flows.commands.campaign import prefect_env\n"
+            f"prefect_env({str(tmp_path / 'camp')!r})\n"
+            "from prefect.settings import PREFECT_HOME, PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS as T\n"
+            "print(PREFECT_HOME.value(), T.value())\n")
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PREFECT_")}
+    env["HOME"] = str(tmp_path / "home")
+    p = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr[-2000:]
+    from storage.urls import local_state_dir
+
+    home, timeout = p.stdout.split()[-2:]
+    assert Path(home) == local_state_dir(str(tmp_path / "camp")) / ".prefect"
+    assert float(timeout) == 180
+
+
 # ---------------------------------------------------------------------------------------
 # happy paths
 # ---------------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import sys
 from pathlib import Path
 from typing import Optional
 
@@ -60,7 +61,10 @@ class _DropUserErrors(logging.Filter):
 
 
 def prefect_env(root: str) -> None:
-    """Zero-setup Prefect for this campaign; call before the first `import prefect`."""
+    """Zero-setup Prefect for this campaign. Prefect reads its settings from the environment
+    when it is first imported; where something imported it already, its settings are
+    reloaded here, or it would keep its defaults (a 20 s ephemeral-server start-up timeout,
+    the user's own PREFECT_HOME) whatever this sets."""
     if "PREFECT_HOME" not in os.environ and "PREFECT_API_URL" not in os.environ:
         os.environ["PREFECT_HOME"] = str(local_state_dir(root) / ".prefect")
     if os.environ.get("PREFECT_HOME"):
@@ -78,6 +82,8 @@ def prefect_env(root: str) -> None:
     os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "180")
     os.environ.setdefault("PREFECT_RESULTS_PERSIST_BY_DEFAULT", "true")
     logging.getLogger("httpx").setLevel(logging.WARNING)
+    if "prefect.context" in sys.modules:
+        sys.modules["prefect.context"].refresh_global_settings_context()
 
 
 def _quiet_prefect_tracebacks() -> None:
