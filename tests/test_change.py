@@ -200,15 +200,15 @@ def test_sparse_path_matches_autograd_rasteriser(wall_state):
     g, cams, cues = wall_state
     st = _state(g, cams, cues)
     d = torch.from_numpy(np.random.default_rng(1).normal(0, 0.8, len(g)).astype(np.float32))
-    for reg in (True, False):
-        st.config.regulariser = reg
+    for reg, lam in ((True, 1.0), (False, 1.0), (True, 1.3)):
+        st.config.regulariser, st.config.regulariser_weight = reg, lam
         for i in range(len(cams)):
             ls, gs = fusion.loss_and_grad_sparse(st.views[i], d, st.config)
             la, ga = fusion.loss_and_grad_autograd(st, st.views[i], d)
             assert ls == pytest.approx(la, abs=1e-6)
             assert float((gs - ga).abs().max()) <= 1e-5
             assert float(ga.abs().max()) > 1e-4          # a real gradient, not all zeros
-    st.config.regulariser = True
+    st.config.regulariser, st.config.regulariser_weight = True, 1.0
     # the same optimisation (same sampled views) on both paths gives the same masks
     masks = {}
     for path in ("sparse", "autograd"):
@@ -224,7 +224,7 @@ def test_sparse_path_matches_autograd_rasteriser(wall_state):
 
 
 @pytest.mark.parametrize("settings", [
-    {}, {"regulariser": False}, {"project_values": True, "max_value": 1.0},
+    {}, {"regulariser": False}, {"regulariser_weight": 1.25}, {"project_values": True, "max_value": 1.0},
     {"value_sh_degree": 1, "project_values": True, "max_value": 1.0}, {"value_sh_degree": 1},
     {"value_sh_degree": 1, "decay_views": 1}, {"decay_views": 2, "decay_power": 1.0},
 ])

@@ -219,6 +219,14 @@ class FusionConfig(BaseModel):
     snap_eps: float = Field(1e-4, gt=0.0, description="the guided filter's regulariser (colours in [0, 1]): "
                             "smaller follows weaker edges")
     regulariser: bool = Field(True, description="the log(1 + mean(M)^2) term of L_SSF (False: paper's ablation)")
+    regulariser_weight: float = Field(1.0, gt=0.0, description="λ of that term, λ·log(1 + mean(M)^2) (1: the "
+                                      "paper). Per pixel the data term pushes m up by C and the regulariser down "
+                                      "by λ·2·mean(M)/(1 + mean(M)^2), about 0.8·λ at the sparse changes of a "
+                                      "round: a Gaussian whose views' mean cue exceeds that balance point climbs "
+                                      "to c = 1 however weak each view's evidence is. 1 in every preset: on GT poses "
+                                      "0.95 gains indoors (dev s11 online +0.030, the resurveyed s11 rounds +0.073) "
+                                      "and loses on the outdoor 360° scenes (s15 refined −0.015, s26 −0.018), 1.05 "
+                                      "and 1.2 lose on the means (README, session 36)")
     n_iter: int = Field(16, description="Adam steps per incoming frame (paper: 16; speed/accuracy knob)")
     current_frame_prob: float = Field(1 / 3, description="probability that a step uses the current frame")
     lr: float = Field(0.01, description="Adam learning rate of d; not fixed by the paper: chosen by an lr sweep "
@@ -318,6 +326,10 @@ class FusionConfig(BaseModel):
     def online_threshold(self) -> float:
         """The threshold of the masks `commit` gives a frame online."""
         return self.mask_threshold if self.online_mask_threshold is None else self.online_mask_threshold
+
+    def regulariser_strength(self) -> float:
+        """λ of L_SSF's regulariser as the loss uses it (0 when the term is off)."""
+        return self.regulariser_weight if self.regulariser else 0.0
 
     def refinement_steps(self, n_views: int) -> int:
         """The post-refinement budget of a round of `n_views` views."""

@@ -59,9 +59,10 @@ def loss_and_grad_sparse(view: ChangeView, d: torch.Tensor, config: FusionConfig
     mean_m = M.mean()
     loss = (C * (1.0 - M)).mean()
     g_M = -C
-    if config.regulariser:
-        loss = loss + torch.log1p(mean_m * mean_m)
-        g_M = g_M + 2.0 * mean_m / (1.0 + mean_m * mean_m)
+    lam = config.regulariser_strength()
+    if lam > 0.0:
+        loss = loss + lam * torch.log1p(mean_m * mean_m)
+        g_M = g_M + lam * 2.0 * mean_m / (1.0 + mean_m * mean_m)
     inside = (m >= 0.0) & (m <= 1.0)
     g_m = g_M * (M * (1.0 - M)) * inside / P
     g_c = effective_transpose(view, g_m, d.shape[0], extra)
@@ -84,7 +85,7 @@ def loss_and_grad_autograd(state: ChangeState, view: ChangeView, d: torch.Tensor
     c = change_values(dd, cfg, state.lobe_at(view))
     out = rasterize(state.geometry, view.camera, backend=backend, override_color=c[:, None])
     m = out.color[..., 0].reshape(-1)
-    loss = ssf_loss(view.cue, m, cfg.regulariser)
+    loss = ssf_loss(view.cue, m, cfg.regulariser_strength())
     loss.backward()
     return float(loss.detach()), dd.grad.detach()
 

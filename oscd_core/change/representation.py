@@ -94,12 +94,13 @@ def supported_regions(mask: np.ndarray, support: np.ndarray, min_pixels: float) 
     return keep[labels]
 
 
-def ssf_loss(cue: torch.Tensor, m: torch.Tensor, regulariser: bool = True) -> torch.Tensor:
-    """L_SSF(C, σ(clamp(m, 0, 1))); without `regulariser` only the data term (ablation)."""
+def ssf_loss(cue: torch.Tensor, m: torch.Tensor, regulariser: float = 1.0) -> torch.Tensor:
+    """L_SSF(C, σ(clamp(m, 0, 1))) with the regulariser weighted by λ = `regulariser` (1: the
+    paper; 0: only the data term, the paper's ablation)."""
     M = torch.sigmoid(m.clamp(0.0, 1.0))
     loss = (cue * (1.0 - M)).mean()
     if regulariser:
-        loss = loss + torch.log1p(M.mean() ** 2)
+        loss = loss + float(regulariser) * torch.log1p(M.mean() ** 2)
     return loss
 
 

@@ -64,9 +64,9 @@ if njit is not None:
         mean_m = mass / P
         loss = data / P
         reg = zero
-        if regulariser:
-            loss += math.log1p(mean_m * mean_m)
-            reg = np.float32(2.0 * mean_m / (1.0 + mean_m * mean_m))
+        if regulariser > 0.0:
+            loss += regulariser * math.log1p(mean_m * mean_m)
+            reg = np.float32(regulariser * 2.0 * mean_m / (1.0 + mean_m * mean_m))
         inv_p = np.float32(1.0 / P)
         for p in range(P):                                   # ∂L/∂m, in M̃'s place
             M = big_m[p]
@@ -141,7 +141,7 @@ def fused_step(state, view) -> float:
     _values(d, means, center, f(cfg.value_offset), f(cfg.value_scale), k, has_max, max_value, x, c, r)
     m = torch.mv(W, torch.from_numpy(c))
     g_m = np.empty(view.n_pixels, np.float32)
-    loss = _pixels(m.numpy(), view.cue.numpy(), bool(cfg.regulariser), g_m)
+    loss = _pixels(m.numpy(), view.cue.numpy(), cfg.regulariser_strength(), g_m)
     g_c = torch.mv(WT, torch.from_numpy(g_m))
     g = np.empty(d.shape, np.float32)
     _gradient(means, center, g_c.numpy(), x, r, f(cfg.value_scale), has_max, max_value, g)

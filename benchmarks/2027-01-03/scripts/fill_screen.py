@@ -42,8 +42,8 @@ def each_scene(out: Path, specs):
             out.write_text(json.dumps(rows, indent=1))
 
 
-def scene_round(spec: str, overrides: dict | None = None):
-    """(scene_setup dict, state, online masks before completion, refined masks before completion);
+def round_at(spec: str, overrides: dict | None = None):
+    """(scene_setup dict, detector, online masks by frame) of one online round of SCENE[:CACHE_ROOT];
     `overrides`: settings of the `cpu` preset ({"fusion.n_iter": 4}, …)."""
     scene, _, root = spec.partition(":")
     su = scene_setup(Path(scene), Path(root) if root else None)
@@ -51,7 +51,21 @@ def scene_round(spec: str, overrides: dict | None = None):
         from oscd_core.change.config import ChangeConfig
 
         su["cfg"] = ChangeConfig.preset("cpu", overrides)
-    det, _ = online_round(su)
+    det, online = online_round(su)
+    return su, det, online
+
+
+def each_round(out: Path, specs, overrides: dict | None = None):
+    """(key, rows, scene_setup dict, detector, online masks) for each scene of `specs` not yet in the
+    JSON `out` (`each_scene`), after one online round of it (`round_at`)."""
+    for key, spec, rows in each_scene(out, specs):
+        yield (key, rows, *round_at(spec, overrides))
+
+
+def scene_round(spec: str, overrides: dict | None = None):
+    """(scene_setup dict, state, online masks before completion, refined masks before completion);
+    `overrides`: settings of the `cpu` preset ({"fusion.n_iter": 4}, …)."""
+    su, det, _ = round_at(spec, overrides)
     st = det.state
     raw_on = st.kept_online_masks()
     refine(st, progress=None)

@@ -5,7 +5,6 @@ object hides from some directions only; the objects' own Gaussians one value), t
 
     python lobe_screen.py OUT.json SCENE[:CACHE_ROOT] ...
 """
-import json
 import os
 import sys
 import time
@@ -16,8 +15,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from common import online_round, scene_setup  # noqa: E402
-from fill_screen import each_scene  # noqa: E402
+from fill_screen import each_round  # noqa: E402
 
 import oscd_core.change.fusion as fusion  # noqa: E402
 from oscd_core.change.online import refine  # noqa: E402
@@ -50,11 +48,8 @@ def refine_with_lobe_on(st, keep: np.ndarray | None):
 
 def main():
     out = Path(sys.argv[1])
-    for key, spec, rows in each_scene(out, sys.argv[2:]):
-        t0 = time.time()
-        scene, _, root = spec.partition(":")
-        su = scene_setup(Path(scene), Path(root) if root else None)
-        det, on = online_round(su)
+    t0 = time.time()
+    for key, rows, su, det, on in each_round(out, sys.argv[2:]):
         st, gt = det.state, su["gt"]
         seg = st.segments
         row = {"online": scores(on, gt)["f1"]}
@@ -62,7 +57,7 @@ def main():
             ref = refine_with_lobe_on(st, keep)
             row[name] = scores(ref, gt)["f1"]
         rows[key] = row
-        print(key, f"{time.time() - t0:.0f}s", {k: round(v, 4) for k, v in row.items()}, flush=True)
+        print(key, f"{time.time() - t0:.0f}s in all", {k: round(v, 4) for k, v in row.items()}, flush=True)
 
 
 if __name__ == "__main__":
