@@ -653,6 +653,18 @@ def test_a_view_with_a_guide_gets_its_mask_snapped(wall_state):
 # ---------------------------------------------------------------------------------------
 # cues and plug-ins
 # ---------------------------------------------------------------------------------------
+def _box(rows: slice, cols: slice, shape=(240, 320)) -> np.ndarray:
+    """A bool mask of one rectangle of a frame."""
+    m = np.zeros(shape, bool)
+    m[rows, cols] = True
+    return m
+
+
+def _soft_shadow(rows: slice, cols: slice, blur: float, shape=(240, 320)) -> np.ndarray:
+    """A rectangle's shadow strength in [0, 1] with edges blurred by a Gaussian of `blur` px."""
+    return cv2.GaussianBlur(_box(rows, cols, shape).astype(np.float32), (0, 0), blur)
+
+
 def test_feature_cue_compares_the_frame_relit_so_a_shadow_is_not_new_texture():
     """A soft shadow multiplies the frame by a smooth gain; dense features saw it as change.
     Relit to the render's local brightness (`relit`, the cpu preset's feature cue), the frame's
@@ -688,6 +700,38 @@ def test_feature_cue_compares_the_frame_relit_so_a_shadow_is_not_new_texture():
     gain = lit_t / _to_chw(frame)[0].clamp_min(1e-6)
     ok = (_to_chw(frame)[0].min(0).values > 0.05) & (lit_t.max(0).values < 1.0)
     assert float((gain[0] - gain[1])[ok].abs().max()) < 1e-4 and float((gain[0] - gain[2])[ok].abs().max()) < 1e-4
+
+
+def test_texture_gate_damps_the_features_in_a_deep_shadow_only():
+    """`cues.feature_texture_gate` with `feature_gate_max_ratio`: where the frame is much darker
+    than the render but keeps its texture (a cast shadow: C_pix low), C_feat is scaled by
+    C_pix / gate; a patch of new texture keeps its C_feat, and so does a region brightened with
+    its texture kept (not darker: the gate does not apply there). Stones at the time of writing:
+    C_pix 0.29 in the shadow, 0.66 on the patch; C_feat in the shadow 0.19 → 0.11 with the gate."""
+    from oscd_core.change.cues import get_dense_features
+    from oscd_core.synthetic.textures import make_texture
+
+    rng = np.random.default_rng(0)
+    H, W = 240, 320
+    cfg = ChangeConfig.preset("cpu").cues.model_copy(update={"feature_guide_radius": 0})
+    assert cfg.feature_texture_gate == 0.0 and ChangeConfig.preset("paper").cues.feature_texture_gate == 0.0
+    gated = cfg.model_copy(update={"feature_texture_gate": 0.5, "feature_gate_max_ratio": 0.6})
+    ext = get_dense_features(cfg)
+    shadow = _soft_shadow(slice(30, 130), slice(20, 150), 1.0)
+    in_shadow, bright = _box(slice(45, 115), slice(35, 135)), _box(slice(150, 220), slice(30, 140))
+    new = _box(slice(80, 160), slice(200, 290))
+    for kind in ("stones", "wood"):
+        render = np.ascontiguousarray(make_texture(kind, 320, rng)[:H, :W], dtype=np.float32) * 0.6
+        frame = render * (1 - 0.65 * shadow)[..., None]
+        frame[bright] = np.clip(frame[bright] * 1.5, 0, 1)
+        frame[new] = make_texture("books", 320, rng)[:80, :90].reshape(-1, 3)
+        off, on = compute_cues(frame, render, cfg, ext), compute_cues(frame, render, gated, ext)
+        mean = lambda m, r: float(m.numpy()[r].mean())   # noqa: E731
+        assert mean(off.pixel, in_shadow) < 0.5 * mean(off.pixel, new), kind   # the shadow keeps the texture
+        assert mean(on.feature, in_shadow) < 0.7 * mean(off.feature, in_shadow), kind
+        assert mean(on.feature, new) > 0.9 * mean(off.feature, new), kind
+        assert torch.equal(on.feature[torch.from_numpy(bright)], off.feature[torch.from_numpy(bright)]), kind
+        assert torch.equal(on.pixel, off.pixel), kind
 
 
 def test_feature_cue_refitted_to_the_edges_stops_at_the_object_and_keeps_it():
@@ -739,13 +783,8 @@ def test_colour_cue_lifts_a_repaint_that_keeps_the_brightness_but_not_a_shadow()
     cfg = ChangeConfig.preset("cpu").cues
     assert cfg.colour_floor > 0 and ChangeConfig.preset("paper").cues.colour_floor == 0
     ext = get_dense_features(cfg)
-    shadow = np.zeros((H, W), np.float32)
-    shadow[40:200, 20:140] = 1
-    shadow = cv2.GaussianBlur(shadow, (0, 0), 3)
-    paint = np.zeros((H, W), bool)
-    paint[80:160, 190:290] = True
-    inner = np.zeros((H, W), bool)
-    inner[90:150, 200:280] = True
+    shadow = _soft_shadow(slice(40, 200), slice(20, 140), 3)
+    paint, inner = _box(slice(80, 160), slice(190, 290)), _box(slice(90, 150), slice(200, 280))
     gains = np.array([0.78, 1.44, 0.59], np.float32)
     gains /= gains.mean()
     for kind in ("stones", "wood"):

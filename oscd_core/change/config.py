@@ -84,6 +84,21 @@ class CueConfig(BaseModel):
                                 "(real lund_s1: recall 0.47–0.66 of its repaint). A shadow or exposure change keeps "
                                 "the chromaticity. 0.5 chosen on the dev and real suites and a distractor-only round "
                                 "(README, issue 13, session 26); 0 = off (the paper)")
+    feature_texture_gate: float = Field(0.0, ge=0.0, description="C_feat is scaled by min(1, C_pix / this) "
+                                        "before C is formed (0: off, the paper). A shadow that an added object "
+                                        "casts keeps the ground's texture (C_pix low) and its chromaticity (C_col "
+                                        "low), but the dense features still see it after the relighting (dev "
+                                        "s15's refined false positives: C_pix 0.24, C_col 0.08, C_feat 0.61 at "
+                                        "the median, as high as its true changes' 0.59). Off in every preset: "
+                                        "a repaint that darkens a surface and keeps its texture and hue is a "
+                                        "shadow to every local cue. GT poses, 17 scenes, gate 0.5 where the frame "
+                                        "is below 0.6 of the render: dev s15 online / refined +0.007 / +0.010, "
+                                        "held-out s26 +0.013 / +0.013, the resurveyed s11 round 2 −0.022 / "
+                                        "−0.011, the means within ±0.002 elsewhere (README, session 36)")
+    feature_gate_max_ratio: float | None = Field(None, gt=0.0, description="the texture gate applies only where "
+                                                 "the frame's local luminance (11×11 Gaussian window) is below "
+                                                 "this share of the render's: a shadow darkens (None: everywhere; "
+                                                 "that cost the dev mean 0.07 online F1)")
     feature: str = Field("xfeat", description="dense feature plug-in: 'xfeat', 'sam2' or 'none'")
     feature_weight: float = Field(1.0, description="C = C_pix + feature_weight * max(C_feat, C_col) (paper: 1)")
     feature_max_side: int = Field(640, description="images are fed to the feature extractor at most this large")

@@ -18,7 +18,9 @@ a shadow's gain), min–max normalised on its own (the official code re-normalis
 C_pix's range, an apparent bug) over a range of at least `feature_floor`. Colour cue C_col (this
 project; `colour_floor` 0 = off, the paper): the windowed chromaticity difference, normalised like
 C_pix over a range of at least `colour_floor`. C = C_pix + max(C_feat, C_col): the dense features
-see luminance, so a repaint that keeps the brightness would otherwise have C_pix alone. Dense
+see luminance, so a repaint that keeps the brightness would otherwise have C_pix alone. Optionally
+(`feature_texture_gate`, off in every preset) C_feat is damped where the frame is much darker than
+the render and C_pix is low: a shadow an added object casts keeps the ground's texture. Dense
 features come from plug-ins chosen by name: `xfeat` (default), `sam2`, `none`.
 """
 
@@ -386,5 +388,12 @@ def compute_cues(inference, rendered, config: CueConfig | None = None,
         if cfg.feature_guide_radius > 0:
             cfeat = edge_aware(cfeat, a, b, cfg.feature_guide_radius, cfg.feature_guide_eps,
                                cfg.feature_guide_subsample)
+    if cfg.feature_texture_gate > 0:
+        gate = (cpix / cfg.feature_texture_gate).clamp(max=1.0)
+        if cfg.feature_gate_max_ratio is not None:
+            lum = _blur(torch.cat([a.mean(1, keepdim=True), b.mean(1, keepdim=True)], 1), cfg.ssim_window,
+                        cfg.ssim_sigma)[0]
+            gate = torch.where(lum[0] + 0.02 < cfg.feature_gate_max_ratio * (lum[1] + 0.02), gate, 1.0)
+        cfeat = cfeat * gate
     comb = cpix + cfg.feature_weight * (cfeat if ccol is None else torch.maximum(cfeat, ccol))
     return ChangeCues(cpix, cfeat, comb, s if keep_ssim else None, ccol)
