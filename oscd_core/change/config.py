@@ -95,10 +95,10 @@ class CueConfig(BaseModel):
                                         "is below 0.6 of the render: dev s15 online / refined +0.007 / +0.010, "
                                         "held-out s26 +0.013 / +0.013, the resurveyed s11 round 2 −0.022 / "
                                         "−0.011, the means within ±0.002 elsewhere (README, session 36)")
-    feature_gate_max_ratio: float | None = Field(None, gt=0.0, description="the texture gate applies only where "
-                                                 "the frame's local luminance (11×11 Gaussian window) is below "
-                                                 "this share of the render's: a shadow darkens (None: everywhere; "
-                                                 "that cost the dev mean 0.07 online F1)")
+    feature_gate_max_ratio: float = Field(0.0, ge=0.0, description="the texture gate applies only where the "
+                                          "frame's local luminance (11×11 Gaussian window) is below this share "
+                                          "of the render's: a shadow darkens (0: everywhere; that cost the dev "
+                                          "mean 0.07 online F1)")
     feature: str = Field("xfeat", description="dense feature plug-in: 'xfeat', 'sam2' or 'none'")
     feature_weight: float = Field(1.0, description="C = C_pix + feature_weight * max(C_feat, C_col) (paper: 1)")
     feature_max_side: int = Field(640, description="images are fed to the feature extractor at most this large")

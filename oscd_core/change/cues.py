@@ -390,7 +390,7 @@ def compute_cues(inference, rendered, config: CueConfig | None = None,
                                cfg.feature_guide_subsample)
     if cfg.feature_texture_gate > 0:
         gate = (cpix / cfg.feature_texture_gate).clamp(max=1.0)
-        if cfg.feature_gate_max_ratio is not None:
+        if cfg.feature_gate_max_ratio > 0:
             lum = _blur(torch.cat([a.mean(1, keepdim=True), b.mean(1, keepdim=True)], 1), cfg.ssim_window,
                         cfg.ssim_sigma)[0]
             gate = torch.where(lum[0] + 0.02 < cfg.feature_gate_max_ratio * (lum[1] + 0.02), gate, 1.0)
