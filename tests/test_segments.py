@@ -187,3 +187,30 @@ def test_the_detector_finds_the_floor_with_the_pose_index_cameras_when_the_refer
     assert np.array_equal(from_index.state.segments, with_cameras.state.segments)
     assert np.array_equal(from_index.state.segments, seg)          # the config's links are the defaults
     assert (OnlineDetector(g, None, "paper").state.segments is None)  # off in the paper preset
+
+
+def test_the_texture_gate_can_spare_the_pixels_of_object_segments(scene):
+    """`cues.feature_gate_region="unsegmented"`: the texture gate acts at pixels of no segment (the
+    floor, the wall) and leaves C_feat at the boxes' and the panel's pixels as it is without the gate.
+    A frame darkened everywhere with its texture kept is, to every local cue, a shadow."""
+    from oscd_core.camera import Frame
+    from oscd_core.change import ChangeConfig, OnlineDetector
+    from oscd_core.recon.reference import ReferenceScene
+
+    g, part, cams, seg = scene
+    ref = ReferenceScene(g, {f"ref_{i}": c for i, c in enumerate(cams)})
+    gate = {"cues.feature_texture_gate": 0.5, "cues.feature_guide_radius": 0}
+    cues = {}
+    for name, over in (("off", {"cues.feature_guide_radius": 0}), ("all", gate),
+                       ("unsegmented", {**gate, "cues.feature_gate_region": "unsegmented"})):
+        det = OnlineDetector(ref, None, ChangeConfig.preset("cpu", over))
+        render, _ = det.render_reference(cams[1], det.config.fusion.min_weight)
+        p = det.prepare(Frame(0.4 * render, cams[1], "f"), cams[1])
+        cues[name] = p.cues.feature.reshape(-1)
+        labels = pixel_segments(p.view, det.state.segments, det.config.fusion.segment_min_weight)
+    on_segment = torch.from_numpy(labels >= 0)
+    assert 0.05 < float(on_segment.float().mean()) < 0.8
+    damped = cues["all"] < cues["off"] - 1e-4
+    assert bool((damped & ~on_segment).any()) and bool((damped & on_segment).any())
+    assert torch.equal(cues["unsegmented"][on_segment], cues["off"][on_segment])
+    assert torch.equal(cues["unsegmented"][~on_segment], cues["all"][~on_segment])

@@ -99,6 +99,10 @@ class CueConfig(BaseModel):
                                           "frame's local luminance (11×11 Gaussian window) is below this share "
                                           "of the render's: a shadow darkens (0: everywhere; that cost the dev "
                                           "mean 0.07 online F1)")
+    feature_gate_region: Literal["all", "unsegmented"] = Field(
+        "all", description="where the texture gate applies: 'all' pixels, or 'unsegmented': only at pixels of "
+        "no object segment of R_ref (`fusion.segment_*`; the ground, walls and façades, where a cast shadow "
+        "falls, while a repaint changes an object; 'all' when `fusion.segment_fill` is off)")
     feature: str = Field("xfeat", description="dense feature plug-in: 'xfeat', 'sam2' or 'none'")
     feature_weight: float = Field(1.0, description="C = C_pix + feature_weight * max(C_feat, C_col) (paper: 1)")
     feature_max_side: int = Field(640, description="images are fed to the feature extractor at most this large")

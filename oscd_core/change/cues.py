@@ -20,7 +20,9 @@ project; `colour_floor` 0 = off, the paper): the windowed chromaticity differenc
 C_pix over a range of at least `colour_floor`. C = C_pix + max(C_feat, C_col): the dense features
 see luminance, so a repaint that keeps the brightness would otherwise have C_pix alone. Optionally
 (`feature_texture_gate`, off in every preset) C_feat is damped where the frame is much darker than
-the render and C_pix is low: a shadow an added object casts keeps the ground's texture. Dense
+the render and C_pix is low: a shadow an added object casts keeps the ground's texture; with
+`feature_gate_region` "unsegmented" only at pixels of no object segment of R_ref (the ground, walls,
+façades: where shadows fall, while a repaint changes an object). Dense
 features come from plug-ins chosen by name: `xfeat` (default), `sam2`, `none`.
 """
 
@@ -357,12 +359,14 @@ class ChangeCues:
 
 def compute_cues(inference, rendered, config: CueConfig | None = None,
                  features: DenseFeatures | None = None, keep_ssim: bool = False,
-                 inference_features: torch.Tensor | None = None) -> ChangeCues:
+                 inference_features: torch.Tensor | None = None,
+                 gate_region: torch.Tensor | np.ndarray | None = None) -> ChangeCues:
     """C_pix, C_feat, C_col (when `colour_floor` > 0) and C of a frame against the reference
     rendered at its pose.
     `inference_features`: the frame's dense map when already computed (the localiser's
     XFeat pass gives it), else it is extracted here; with `feature_relight_sigma` the
-    features are those of the frame relit to the render's local brightness (`relit`)."""
+    features are those of the frame relit to the render's local brightness (`relit`).
+    `gate_region`: the pixels (H×W bool) where `feature_texture_gate` may act (None: all)."""
     cfg = config or CueConfig()
     a, b = _to_chw(inference), _to_chw(rendered)
     if a.shape != b.shape:
@@ -394,6 +398,8 @@ def compute_cues(inference, rendered, config: CueConfig | None = None,
             lum = _blur(torch.cat([a.mean(1, keepdim=True), b.mean(1, keepdim=True)], 1), cfg.ssim_window,
                         cfg.ssim_sigma)[0]
             gate = torch.where(lum[0] + 0.02 < cfg.feature_gate_max_ratio * (lum[1] + 0.02), gate, 1.0)
+        if gate_region is not None:
+            gate = torch.where(torch.as_tensor(gate_region, dtype=torch.bool).reshape(H, W), gate, 1.0)
         cfeat = cfeat * gate
     comb = cpix + cfg.feature_weight * (cfeat if ccol is None else torch.maximum(cfeat, ccol))
     return ChangeCues(cpix, cfeat, comb, s if keep_ssim else None, ccol)

@@ -36,7 +36,7 @@ from .cues import ChangeCues, compute_cues, get_dense_features
 from .fusion import fuse_frame, optimise
 from .pipeline import pipelined, with_intra_op_threads
 from .representation import ChangeState, ChangeView
-from .segments import segments_for
+from .segments import pixel_segments, segments_for
 from .snap import edge_guide
 
 log = logging.getLogger(__name__)
@@ -242,7 +242,11 @@ class OnlineDetector:
         if p.result is not None:
             return p
         t0 = time.perf_counter()
-        p.cues = compute_cues(p.image, p.rendered, self.config.cues, self.features, inference_features=p.dense)
+        c, f = self.config.cues, self.config.fusion
+        region = None
+        if c.feature_texture_gate > 0 and c.feature_gate_region == "unsegmented" and self.state.segments is not None:
+            region = pixel_segments(p.view, self.state.segments, f.segment_min_weight, f.compiled) < 0
+        p.cues = compute_cues(p.image, p.rendered, c, self.features, inference_features=p.dense, gate_region=region)
         p.view.cue = p.cues.combined.reshape(-1).float().contiguous()
         if self.config.fusion.snap_radius > 0:
             p.view.guide = edge_guide(p.image, p.rendered)
