@@ -2,7 +2,8 @@
 exposure, white balance, gamma) and compared against that scene's cached reference (the same survey),
 GT poses, the `cpu` preset: pixels flagged online, refined and by pairwise (issue 13 item 2's bounds:
 1 % online, 2 % refined).
-usage: changefree_suite.py SUITE CACHE OUT.json   (CACHE: where `oscd bench detect` cached the references)"""
+usage: changefree_suite.py SUITE CACHE OUT.json [SECTION.KEY=VALUE ...]   (CACHE: where `oscd bench detect`
+cached the references; KEY=VALUE: settings over the `cpu` preset, values as JSON)"""
 import json, os, sys
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../2026-12-23c/scripts"))
 from pathlib import Path
@@ -14,6 +15,7 @@ from oscd_core.change.online import refine
 from oscd_core.synthetic import SUITES, cached_site, get_preset
 
 suite, cache, out = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])
+overrides = {k: json.loads(v) for k, v in (a.split("=", 1) for a in sys.argv[4:])}
 rows = json.loads(out.read_text()) if out.exists() else {}
 for preset, seed in SUITES[suite]:
     base = get_preset(preset)
@@ -26,6 +28,10 @@ for preset, seed in SUITES[suite]:
     if not link.exists():
         link.symlink_to(cache / scene)
     su = scene_setup(site, cache)
+    if overrides:
+        from oscd_core.change.config import ChangeConfig
+
+        su["cfg"] = ChangeConfig.preset("cpu", overrides)
     cfg = su["cfg"]
     det, on = online_round(su)
     pw = {v.name: (v.cue.reshape(v.height, v.width) > cfg.baselines.pairwise_threshold).numpy() for v in det.state.views}
