@@ -102,7 +102,9 @@ class CueConfig(BaseModel):
     feature_gate_region: Literal["all", "unsegmented"] = Field(
         "all", description="where the texture gate applies: 'all' pixels, or 'unsegmented': only at pixels of "
         "no object segment of R_ref (`fusion.segment_*`; the ground, walls and façades, where a cast shadow "
-        "falls, while a repaint changes an object; 'all' when `fusion.segment_fill` is off)")
+        "falls, while a repaint changes an object; 'all' when `fusion.segment_fill` is off). GT poses, 17 "
+        "scenes, gate 0.3 below 0.8: the resurveyed s11 round 2 online −0.034 → −0.020 against the preset; dev, "
+        "real and held-out means +0.0005, +0.0002, +0.0017 (README, session 37)")
     feature: str = Field("xfeat", description="dense feature plug-in: 'xfeat', 'sam2' or 'none'")
     feature_weight: float = Field(1.0, description="C = C_pix + feature_weight * max(C_feat, C_col) (paper: 1)")
     feature_max_side: int = Field(640, description="images are fed to the feature extractor at most this large")
