@@ -17,10 +17,12 @@ from oscd_core.recon.reference import build_reference
 torch.set_num_threads(1)
 
 
-def scene_setup(scene: Path, cache_root: Path | None = None) -> dict:
+def scene_setup(scene: Path, cache_root: Path | None = None, overrides: dict | None = None) -> dict:
     """The `cpu` preset, the cached reference (dev: /work/cache/bench_update, 1500 iterations; lund_door
     sites: /work/cache/real_refs, 700; a long site, `<cache>/long/<scene>_n<N>`, its scene's; `cache_root`:
-    another cache, e.g. the held-out suite's), GT masks, GT inference poses and the frames."""
+    another cache, e.g. the held-out suite's), GT masks, GT inference poses and the frames. `overrides`:
+    settings over the preset for the detection ({"fusion.n_iter": 4}, strings as `parse_assignments`
+    gives them too); the reference and its pose index are always the preset's."""
     layout = SceneLayout.from_dir(scene, use_gt_poses=True)
     cfg = ChangeConfig.preset("cpu")
     real = "lund" in scene.name
@@ -33,6 +35,8 @@ def scene_setup(scene: Path, cache_root: Path | None = None) -> dict:
     model = read_colmap_model(scene / "inference_scene" / "sparse_gt")
     poses = {Path(n).stem: c for n, c in model.cameras.items()}
     frames = list(frames_from_folder(layout.inference_images, next(iter(poses.values()))))
+    if overrides:
+        cfg = ChangeConfig.preset("cpu", overrides)
     return {"cfg": cfg, "ref": ref, "index": index, "gt": gt, "poses": poses, "frames": frames}
 
 

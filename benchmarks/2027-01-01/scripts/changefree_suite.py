@@ -3,7 +3,7 @@ exposure, white balance, gamma) and compared against that scene's cached referen
 GT poses, the `cpu` preset: pixels flagged online, refined and by pairwise (issue 13 item 2's bounds:
 1 % online, 2 % refined).
 usage: changefree_suite.py SUITE CACHE OUT.json [SECTION.KEY=VALUE ...]   (CACHE: where `oscd bench detect`
-cached the references; KEY=VALUE: settings over the `cpu` preset, values as JSON)"""
+cached the references; KEY=VALUE: settings over the `cpu` preset, as `oscd ... --set` takes them)"""
 import json, os, sys
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../2026-12-23c/scripts"))
 from pathlib import Path
@@ -12,10 +12,11 @@ import numpy as np
 
 from common import online_round, scene_setup
 from oscd_core.change.online import refine
+from oscd_core.config import parse_assignments
 from oscd_core.synthetic import SUITES, cached_site, get_preset
 
 suite, cache, out = sys.argv[1], Path(sys.argv[2]), Path(sys.argv[3])
-overrides = {k: json.loads(v) for k, v in (a.split("=", 1) for a in sys.argv[4:])}
+overrides = parse_assignments(sys.argv[4:])
 rows = json.loads(out.read_text()) if out.exists() else {}
 for preset, seed in SUITES[suite]:
     base = get_preset(preset)
@@ -27,11 +28,7 @@ for preset, seed in SUITES[suite]:
     link = cache / site.name        # the change-free site's survey is its scene's: share the cached reference
     if not link.exists():
         link.symlink_to(cache / scene)
-    su = scene_setup(site, cache)
-    if overrides:
-        from oscd_core.change.config import ChangeConfig
-
-        su["cfg"] = ChangeConfig.preset("cpu", overrides)
+    su = scene_setup(site, cache, overrides)
     cfg = su["cfg"]
     det, on = online_round(su)
     pw = {v.name: (v.cue.reshape(v.height, v.width) > cfg.baselines.pairwise_threshold).numpy() for v in det.state.views}

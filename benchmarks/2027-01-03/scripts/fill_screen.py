@@ -46,11 +46,7 @@ def round_at(spec: str, overrides: dict | None = None):
     """(scene_setup dict, detector, online masks by frame) of one online round of SCENE[:CACHE_ROOT];
     `overrides`: settings of the `cpu` preset ({"fusion.n_iter": 4}, …)."""
     scene, _, root = spec.partition(":")
-    su = scene_setup(Path(scene), Path(root) if root else None)
-    if overrides:
-        from oscd_core.change.config import ChangeConfig
-
-        su["cfg"] = ChangeConfig.preset("cpu", overrides)
+    su = scene_setup(Path(scene), Path(root) if root else None, overrides)
     det, online = online_round(su)
     return su, det, online
 

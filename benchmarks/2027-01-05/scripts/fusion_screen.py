@@ -2,9 +2,10 @@
 overrides), then the preset's refinement; F1 and flagged share of the online and refined masks (both
 completed to whole segments, as the preset does).
 
-    python fusion_screen.py OUT.json [fusion.KEY=VALUE ...] SCENE[:CACHE_ROOT] ...
+    python fusion_screen.py OUT.json [SECTION.KEY=VALUE ...] SCENE[:CACHE_ROOT] ...
+
+SECTION.KEY=VALUE as `oscd ... --set` takes them (`oscd_core.config.parse_assignments`).
 """
-import json
 import os
 import sys
 import time
@@ -17,6 +18,7 @@ import numpy as np  # noqa: E402
 from fill_screen import each_round  # noqa: E402
 
 from oscd_core.change.online import refine  # noqa: E402
+from oscd_core.config import parse_assignments  # noqa: E402
 from oscd_core.eval.detect import scores  # noqa: E402
 
 
@@ -27,7 +29,7 @@ def flagged(masks):
 def main():
     out = Path(sys.argv[1])
     sets = [a for a in sys.argv[2:] if "=" in a and a.split("=", 1)[0].count(".") == 1]
-    overrides = {k: json.loads(v) for k, v in (a.split("=", 1) for a in sets)}
+    overrides = parse_assignments(sets)
     t0 = time.time()
     for key, rows, su, det, on in each_round(out, sys.argv[2 + len(sets):], overrides):
         ref = refine(det.state, progress=None)
