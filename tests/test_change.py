@@ -803,6 +803,37 @@ def test_colour_cue_lifts_a_repaint_that_keeps_the_brightness_but_not_a_shadow()
         assert torch.equal(c.combined, c.pixel + torch.maximum(c.feature, c.colour))
 
 
+def test_colour_cues_on_the_renders_white_balance_see_a_subtle_repaint_and_not_the_rounds_white_balance():
+    """A round's white balance multiplies each channel by its own gain, so as captured every pixel's
+    chromaticity moves, and a repaint whose tint partly undoes it hides. Taken to the render's
+    balance first (`colour_match` 'gain': the median of render / frame per channel, which a repaint
+    of a quarter of the frame does not move), only the repainted object's chromaticity differs."""
+    from oscd_core.change.cues import NoFeatures, _to_chw, matched_gains
+    from oscd_core.synthetic.textures import make_texture
+
+    rng = np.random.default_rng(0)
+    H, W = 240, 320
+    paint, inner, far = _box(slice(60, 180), slice(40, 200)), _box(slice(70, 170), slice(50, 190)), \
+        _box(slice(0, 240), slice(240, 320))
+    assert ChangeConfig.preset("paper").cues.colour_match == "none"
+    for kind in ("stones", "wood"):
+        render = np.ascontiguousarray(make_texture(kind, 320, rng)[:H, :W], dtype=np.float32) * 0.8 + 0.1
+        frame = render * np.array([1.1, 1.0, 0.88], np.float32)
+        frame[paint] *= np.array([0.8, 0.86, 1.0], np.float32)
+        frame = np.clip(frame, 0, 1)
+        matched = matched_gains(_to_chw(frame), _to_chw(render))[0].permute(1, 2, 0).numpy()
+        assert np.abs(matched - render)[far].max() < 1e-4, kind
+        cues = {}
+        for mode in ("none", "gain"):
+            cfg = ChangeConfig.preset("cpu", {"cues.colour_match": mode, "cues.feature": "none",
+                                              "cues.colour_floor": 0.2}).cues
+            cues[mode] = compute_cues(frame, render, cfg, NoFeatures())
+        mean = lambda c, r: float(c.numpy()[r].mean())   # noqa: E731
+        assert mean(cues["none"].combined, far) > 0.5 and mean(cues["none"].colour, inner) < 0.05, kind
+        assert mean(cues["gain"].combined, far) < 0.01 and mean(cues["gain"].colour, far) < 0.01, kind
+        assert mean(cues["gain"].colour, inner) > 0.3 and mean(cues["gain"].combined, inner) > 0.8, kind
+
+
 @pytest.mark.parametrize("shape, window, sigma", [((1, 15, 240, 320), 11, 1.5), ((1, 2, 60, 80), 49, 8.0),
                                                    ((1, 1, 4, 13), 11, 1.5), ((1, 3, 31, 17), 7, 0.8)])
 def test_cue_blur_matches_kornia(shape, window, sigma):
@@ -1112,7 +1143,8 @@ def test_distractor_only_round_gives_near_empty_online_masks(distractor_round):
     # edges lowered it more (2.83 → 2.53 %) than the fused masks (1.91 → 1.86 %; session 29). The
     # tiny reference is trained afresh, and its float rounding follows the CPU: on session 31's
     # machine (AVX-512) 2.14 % against 2.86 % (0.75×) at 300 iterations, 1.67 % against 2.16 %
-    # (0.77×) at the fixture's 500, so the bound leaves room above both machines
+    # (0.77×) at the fixture's 500, so the bound leaves room above both machines. With the chromaticity
+    # on the render's white balance and colour floor 0.3 (session 38): 1.65 % against 2.20 % (0.75×)
     online, _, pairwise, fused_only = distractor_round
     assert fused_only < 0.01, fused_only
     assert online < 0.8 * pairwise, (online, pairwise)
@@ -1121,7 +1153,8 @@ def test_distractor_only_round_gives_near_empty_online_masks(distractor_round):
 @pytest.mark.slow
 def test_distractor_only_round_stays_near_empty_after_refinement(distractor_round):
     # 800 steps with the paper's rule flagged 2.9 % here (a moved light's shadow on the tiny
-    # reference); a budget per view and the frame's own cue in the mask keep it below 2 %
+    # reference); a budget per view and the frame's own cue in the mask keep it below 2 % (session 38:
+    # 1.69 %; colour floor 0.2 instead of 0.3 gave 2.20 %)
     _, refined, _, _ = distractor_round
     assert refined < 0.02, refined
 

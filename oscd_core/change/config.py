@@ -76,14 +76,24 @@ class CueConfig(BaseModel):
                                          "this many times (the fast guided filter; C_feat itself comes from a "
                                          "quarter-resolution grid): about 5 ms a 320x240 frame at 4, 22 at 2, 53 "
                                          "exact (1); 2 and 4 scored alike (README, session 29)")
-    colour_floor: float = Field(0.5, ge=0.0, description="the colour cue C_col: the windowed chromaticity "
+    colour_floor: float = Field(0.3, ge=0.0, description="the colour cue C_col: the windowed chromaticity "
                                 "difference (the chroma term of C_pix) min–max normalised like C_pix, over a range "
                                 "of at least this, in raw Σ_c|Δ chromaticity| units. C = C_pix + feature_weight·"
                                 "max(C_feat, C_col): the dense features see the relit frame's luminance, so a repaint "
                                 "that keeps the brightness had only C_pix and stayed below the masks' threshold "
                                 "(real lund_s1: recall 0.47–0.66 of its repaint). A shadow or exposure change keeps "
-                                "the chromaticity. 0.5 chosen on the dev and real suites and a distractor-only round "
-                                "(README, issue 13, session 26); 0 = off (the paper)")
+                                "the chromaticity. 0.5 was chosen on the frame as captured (README, issue 13, session "
+                                "26); with `colour_match` 'gain', 0.3 (0.2 flagged 2.2 % of the tests' distractor-only "
+                                "round after refinement; README, session 38). 0 = off (the paper)")
+    colour_match: Literal["none", "gain"] = Field("gain", description="the chromaticity terms (C_col, C_pix's) "
+                                                  "compare the render with the frame taken to its white balance: one "
+                                                  "gain per channel, the median over the frame of render / frame "
+                                                  "(`cues.matched_gains`). A round's white balance moves every pixel's "
+                                                  "chromaticity, a repaint one object's. GT poses, 17 scenes, with "
+                                                  "colour_floor 0.3: online / refined F1 dev +0.008 / +0.013, real "
+                                                  "+0.0005, held-out −0.0007 / −0.0012, resurveyed +0.013 / +0.002; the "
+                                                  "change-free held-out s26 0.86 → 0.11 % flagged (README, session 38). "
+                                                  "'none': the frame as captured (the paper)")
     feature_texture_gate: float = Field(0.0, ge=0.0, description="C_feat is scaled by min(1, C_pix / this) "
                                         "before C is formed (0: off, the paper). A shadow that an added object "
                                         "casts keeps the ground's texture (C_pix low) and its chromaticity (C_col "
@@ -424,7 +434,7 @@ class ChangeConfig(BaseModel):
 #: no colour cue
 PAPER_CUES = {"pixel_cue": "l1_dssim", "feature_upsample": 1.0, "pixel_quantile": 1.0, "pixel_floor": 0.0,
               "feature_floor": 0.0, "feature_relight_sigma": 0.0, "feature_guide_radius": 0,
-              "colour_floor": 0.0}
+              "colour_floor": 0.0, "colour_match": "none"}
 #: the paper's masks and refinement: m > 0.5, a fixed 3000 steps after the round, uniform draws
 PAPER_FUSION = {"mask_rule": "fused", "refine_steps": 3000, "offline_steps": 3000, "reservoir_views": 0,
                 "refine_block_views": 0}

@@ -18,7 +18,10 @@ a shadow's gain), min–max normalised on its own (the official code re-normalis
 C_pix's range, an apparent bug) over a range of at least `feature_floor`. Colour cue C_col (this
 project; `colour_floor` 0 = off, the paper): the windowed chromaticity difference, normalised like
 C_pix over a range of at least `colour_floor`. C = C_pix + max(C_feat, C_col): the dense features
-see luminance, so a repaint that keeps the brightness would otherwise have C_pix alone. Optionally
+see luminance, so a repaint that keeps the brightness would otherwise have C_pix alone. With
+`colour_match` "gain" both chromaticity terms compare the render with the frame taken to its white
+balance (`matched_gains`, one gain per channel for the whole frame): a round's white balance moves
+every pixel's chromaticity, a repaint only its object's. Optionally
 (`feature_texture_gate`, off in every preset) C_feat is damped where the frame is much darker than
 the render and C_pix is low: a shadow an added object casts keeps the ground's texture; with
 `feature_gate_region` "unsegmented" only at pixels of no object segment of R_ref (the ground, walls,
@@ -112,6 +115,18 @@ def relit(image: torch.Tensor, target: torch.Tensor, sigma: float, eps: float = 
     lum = _blur(torch.cat([image.mean(1, keepdim=True), target.mean(1, keepdim=True)], 1), k, sigma)
     gain = ((lum[:, 1:] + eps) / (lum[:, :1] + eps)).clamp(1.0 / max_gain, max_gain)
     return (image * gain).clamp(0.0, 1.0)
+
+
+def matched_gains(image: torch.Tensor, target: torch.Tensor, dark: float = 0.05) -> torch.Tensor:
+    """`image` (1×3×H×W) times one gain per channel, the median over the pixels brighter than `dark` in
+    both of target_c / image_c: a white balance or exposure change of the whole frame (von Kries), fitted
+    by a median so that a changed region of less than half the frame does not move it."""
+    x, y = image[0].reshape(3, -1), target[0].reshape(3, -1)
+    ok = (x.min(0).values > dark) & (y.min(0).values > dark)
+    if int(ok.sum()) < 16:
+        return image
+    g = (y[:, ok] / x[:, ok]).median(1).values
+    return (image * g.view(1, 3, 1, 1)).clamp(0.0, 1.0)
 
 
 def chromaticity_difference(a: torch.Tensor, b: torch.Tensor, window: int = 11, sigma: float = 1.5,
@@ -372,10 +387,13 @@ def compute_cues(inference, rendered, config: CueConfig | None = None,
     if a.shape != b.shape:
         raise InputError(f"cues: image {tuple(a.shape[2:])} and render {tuple(b.shape[2:])} differ in size")
     H, W = a.shape[2:]
-    chroma = chromaticity_difference(a, b, cfg.ssim_window, cfg.ssim_sigma) if cfg.colour_floor > 0 else None
+    chroma = None
+    if cfg.colour_floor > 0 or cfg.colour_match == "gain":    # the chroma terms of C_pix and C_col
+        am = matched_gains(a, b) if cfg.colour_match == "gain" else a
+        chroma = chromaticity_difference(am, b, cfg.ssim_window, cfg.ssim_sigma)
     c, s = _pixel_cue(a, b, cfg, want_ssim=keep_ssim, chroma=chroma)
     cpix = _normalise_pixel(c, cfg)
-    ccol = robust_minmax(chroma, cfg.pixel_quantile, cfg.eps, cfg.colour_floor) if chroma is not None else None
+    ccol = robust_minmax(chroma, cfg.pixel_quantile, cfg.eps, cfg.colour_floor) if cfg.colour_floor > 0 else None
     ext = features if features is not None else get_dense_features(cfg)
     if isinstance(ext, NoFeatures) or cfg.feature_weight == 0:
         cfeat = torch.zeros_like(cpix)

@@ -75,16 +75,22 @@ def segments_for(gaussians: Gaussians, cameras: Sequence[Camera], config) -> np.
                               config.segment_min_gaussians, config.segment_max_share)
 
 
-def _components(pts: np.ndarray, cameras: Sequence[Camera], eps: float, min_gaussians: int,
-                max_share: float) -> np.ndarray:
-    """Single-linkage components at `eps` of the points off the floor (inliers within eps, off it
-    farther than eps / 2) holding `min_gaussians` to `max_share` of the points; −1 elsewhere."""
+def off_floor(pts: np.ndarray, cameras: Sequence[Camera], eps: float) -> np.ndarray:
+    """The points off the floor (bool): farther than eps / 2 from the floor plane found with inliers
+    within eps; every point when there are no cameras or no floor."""
     off = np.ones(len(pts), bool)
     if len(cameras):
         up, floor = floor_plane(cameras, pts, eps)
         if floor is not None:
             off = np.abs(pts @ up - floor) > 0.5 * eps
-    idx = np.flatnonzero(off)
+    return off
+
+
+def _components(pts: np.ndarray, cameras: Sequence[Camera], eps: float, min_gaussians: int,
+                max_share: float) -> np.ndarray:
+    """Single-linkage components at `eps` of the points off the floor (`off_floor`) holding
+    `min_gaussians` to `max_share` of the points; −1 elsewhere."""
+    idx = np.flatnonzero(off_floor(pts, cameras, eps))
     labels = single_linkage(pts[idx], eps)
     size = np.bincount(labels)
     ok = (size >= min_gaussians) & (size <= max_share * len(pts))

@@ -118,3 +118,20 @@ def refined_round(scene: Path, record_cues: bool = False, before_refine=None) ->
     if record_cues:   # the warm-up's cues come first; the frames' are the last len(names)
         out["cues"] = [c.numpy() for c in recorded if c.pixel.shape[0] > 10][-len(names):]
     return out
+
+
+def tiny_sites(ref_dir: Path):
+    """The tests' tiny site (seed 1), its distractor-only round and the tests' fixture reference (500
+    iterations at 160 px, cached in `ref_dir`): (site, distractor site, reference, pose index)."""
+    from oscd_core.recon.train import TrainConfig
+    from oscd_core.synthetic import cached_site, get_preset
+
+    site = cached_site("tiny", 1)
+    base = get_preset("tiny")
+    dis = cached_site(base.model_copy(update={"name": "tiny_indoor_ff_distractors_only",
+                                              "changes": base.changes.model_copy(update={"n_changes": (0, 0)})}), 1)
+    tc = TrainConfig.preset("test", iterations=500, max_side=160, holdout_every=0, init_scale=0.5)
+    lay = SceneLayout.from_dir(site)
+    ref, index = build_reference(lay.reference_images, Path(ref_dir), lay.reference_model, train=tc, pose="cpu",
+                                 progress=False)
+    return site, dis, ref, index

@@ -5,6 +5,7 @@ pairwise's, and the change round's F1.
 
     python tiny_niter.py REF_DIR
 """
+import os
 import sys
 from pathlib import Path
 import numpy as np, torch
@@ -14,18 +15,11 @@ from oscd_core.change.online import OnlineDetector, detect_online, frames_from_f
 from oscd_core.change.baselines import pairwise_masks
 from oscd_core.io import load_gt_masks
 from oscd_core.eval.detect import scores
-from oscd_core.recon.reference import build_reference
-from oscd_core.recon.train import TrainConfig
-from oscd_core.synthetic import cached_site, get_preset
 torch.set_num_threads(1)
-site = cached_site("tiny", 1)
-base = get_preset("tiny")
-dis = cached_site(base.model_copy(update={"name": "tiny_indoor_ff_distractors_only",
-                                          "changes": base.changes.model_copy(update={"n_changes": (0, 0)})}), 1)
-tc = TrainConfig.preset("test", iterations=500, max_side=160, holdout_every=0, init_scale=0.5)
-lay = SceneLayout.from_dir(site)
-ref, index = build_reference(lay.reference_images, Path(sys.argv[1]), lay.reference_model, train=tc,
-                             pose="cpu", progress=False)
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "../../2026-12-23c/scripts"))
+from common import tiny_sites  # noqa: E402
+
+site, dis, ref, index = tiny_sites(Path(sys.argv[1]))
 for s in (dis, site):
     lay = SceneLayout.from_dir(s)
     cfg = ChangeConfig.preset("cpu")
