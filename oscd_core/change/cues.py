@@ -117,16 +117,18 @@ def relit(image: torch.Tensor, target: torch.Tensor, sigma: float, eps: float = 
     return (image * gain).clamp(0.0, 1.0)
 
 
-def matched_gains(image: torch.Tensor, target: torch.Tensor, dark: float = 0.05) -> torch.Tensor:
-    """`image` (1×3×H×W) times one gain per channel, the median over the pixels brighter than `dark` in
-    both of target_c / image_c: a white balance or exposure change of the whole frame (von Kries), fitted
-    by a median so that a changed region of less than half the frame does not move it."""
-    x, y = image[0].reshape(3, -1), target[0].reshape(3, -1)
-    ok = (x.min(0).values > dark) & (y.min(0).values > dark)
+def matched_gains(image: torch.Tensor, target: torch.Tensor, dark: float = 0.05, stride: int = 2) -> torch.Tensor:
+    """`image` (1×3×H×W) times one gain per channel, the median of target_c / image_c over the pixels
+    brighter than `dark` in both (every `stride`-th row and column): a white balance or exposure change
+    of the whole frame (von Kries), fitted by a median so that a changed region of less than half the
+    frame does not move it."""
+    x = image[0, :, ::stride, ::stride].reshape(3, -1).detach().cpu().numpy()
+    y = target[0, :, ::stride, ::stride].reshape(3, -1).detach().cpu().numpy()
+    ok = (x.min(0) > dark) & (y.min(0) > dark)
     if int(ok.sum()) < 16:
         return image
-    g = (y[:, ok] / x[:, ok]).median(1).values
-    return (image * g.view(1, 3, 1, 1)).clamp(0.0, 1.0)
+    g = np.median(y[:, ok] / x[:, ok], axis=1).astype(np.float32)
+    return (image * torch.from_numpy(g).to(image).view(1, 3, 1, 1)).clamp(0.0, 1.0)
 
 
 def chromaticity_difference(a: torch.Tensor, b: torch.Tensor, window: int = 11, sigma: float = 1.5,
