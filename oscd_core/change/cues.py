@@ -389,8 +389,8 @@ def compute_cues(inference, rendered, config: CueConfig | None = None,
     if a.shape != b.shape:
         raise InputError(f"cues: image {tuple(a.shape[2:])} and render {tuple(b.shape[2:])} differ in size")
     H, W = a.shape[2:]
-    chroma = None
-    if cfg.colour_floor > 0 or cfg.colour_match == "gain":    # the chroma terms of C_pix and C_col
+    chroma = None    # the chroma term of C_col, and of C_pix when the gain must reach it too
+    if cfg.colour_floor > 0 or (cfg.colour_match == "gain" and cfg.pixel_cue in ("texture", "invariant")):
         am = matched_gains(a, b) if cfg.colour_match == "gain" else a
         chroma = chromaticity_difference(am, b, cfg.ssim_window, cfg.ssim_sigma)
     c, s = _pixel_cue(a, b, cfg, want_ssim=keep_ssim, chroma=chroma)
